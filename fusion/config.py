@@ -1,0 +1,256 @@
+"""The run configuration: one TOML file, one frozen dataclass per section, every default documented.
+
+Each field carries ``metadata={"doc": ..., "unit": ..., "min": ..., "max": ..., "choices": ...}``;
+:func:`config_from_mapping` validates types, ranges and unknown keys with one-line errors, and
+:func:`config_to_toml` prints the effective configuration with each field's documentation (this is
+what ``fbnav config show`` prints). Sections are owned by the component that reads them; add a field
+here (with its doc) rather than reading ad-hoc keys elsewhere.
+
+Pure computation: parsing takes TOML *text* (``tomllib``); reading the file is the caller's job.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+import tomllib
+from dataclasses import dataclass, field
+from typing import Any, get_type_hints
+
+from fusion.errors import ConfigError
+
+
+def _f(default: Any, doc: str, unit: str = "", **limits: Any) -> Any:
+    """A documented dataclass field."""
+    return field(default=default, metadata={"doc": doc, "unit": unit, **limits})
+
+
+@dataclass(frozen=True, slots=True)
+class SensorConfig:
+    """Assumed 1-sigma sensor errors, used by the filter's noise model and the localiser's covariance."""
+
+    attitude_sigma_deg: float = _f(0.7, "AHRS roll/pitch error (noise plus slowly varying bias)", "deg", min=0.0, max=20.0)
+    yaw_sigma_deg: float = _f(2.5, "AHRS yaw noise without a compass", "deg", min=0.0, max=45.0)
+    heading_bias_rw_deg_per_min: float = _f(1.0, "random walk of the AHRS yaw error after GPS loss", "deg/min", min=0.0, max=60.0)
+    airspeed_sigma_mps: float = _f(0.7, "airspeed sensor noise", "m/s", min=0.0, max=10.0)
+    airspeed_scale_sigma: float = _f(0.05, "initial uncertainty of the airspeed scale factor", "", min=0.0, max=0.5)
+    height_sigma_m: float = _f(2.0, "height above ground error (baro drift, flat-ground model)", "m", min=0.0, max=100.0)
+    wind_rw_mps_per_sqrt_s: float = _f(0.05, "wind random walk (gusts and slow change)", "m/s/sqrt(s)", min=0.0, max=5.0)
+
+
+@dataclass(frozen=True, slots=True)
+class VisionConfig:
+    """Vision localiser settings (owned by the vision issue)."""
+
+    matcher: str = _f("robust", "registration method", choices=("robust", "paper"))
+    detector: str = _f("orb", "feature detector of the robust matcher", choices=("orb", "sift"))
+    max_features: int = _f(1500, "features detected per image", "", min=50, max=20000)
+    ratio_test: float = _f(0.8, "Lowe ratio for descriptor matches", "", min=0.1, max=1.0)
+    ransac_threshold_px: float = _f(3.0, "RANSAC inlier threshold", "px", min=0.1, max=50.0)
+    min_inliers: int = _f(12, "fewest inliers that make a fix", "", min=3, max=10000)
+    pixel_sigma_px: float = _f(1.0, "feature position noise used for the fix covariance", "px", min=0.05, max=50.0)
+    max_slant_range_m: float = _f(600.0, "rays hitting the ground beyond this range are invalid (horizon cut)", "m", min=10.0, max=100000.0)
+    min_depression_deg: float = _f(8.0, "rays less steep than this below the horizon are invalid", "deg", min=0.5, max=89.0)
+    search_sigma: float = _f(3.0, "search region half-size in prior sigmas (plus the footprint)", "sigma", min=1.0, max=10.0)
+    paper_gaussian_sigma_px: float = _f(3.0, "the paper matcher's 'aggressive' Gaussian", "px", min=0.5, max=20.0)
+    paper_canny_t1: float = _f(0.05, "paper Canny low threshold (fraction of max gradient, MATLAB semantics)", "", min=0.0, max=1.0)
+    paper_canny_t2: float = _f(0.1, "paper Canny high threshold (fraction of max gradient)", "", min=0.0, max=1.0)
+
+
+@dataclass(frozen=True, slots=True)
+class GpsConfig:
+    """How GPS samples are weighted and judged."""
+
+    uere_m: float = _f(3.0, "user-equivalent range error; sigma = HDOP x UERE when h_acc is unknown", "m", min=0.1, max=100.0)
+    min_fix_type: int = _f(3, "fix types below this are treated as no GPS", "", min=2, max=6)
+    max_h_acc_m: float = _f(10.0, "GPS worse than this is treated as lost", "m", min=0.5, max=1000.0)
+    stale_after_s: float = _f(1.0, "GPS is lost when no sample arrived for this long", "s", min=0.1, max=60.0)
+
+
+@dataclass(frozen=True, slots=True)
+class FilterConfig:
+    """EKF settings (owned by the fusion issue)."""
+
+    gate_sigma: float = _f(5.0, "innovation gate (Mahalanobis distance)", "sigma", min=1.0, max=100.0)
+    initial_position_sigma_m: float = _f(10.0, "position sigma at start without GPS", "m", min=0.1, max=10000.0)
+    initial_wind_sigma_mps: float = _f(5.0, "wind sigma at start", "m/s", min=0.0, max=50.0)
+    initial_heading_bias_sigma_deg: float = _f(5.0, "heading-bias sigma at start", "deg", min=0.0, max=180.0)
+    reset_after_rejected_s: float = _f(5.0, "reset to vision after this long of consistently rejected fixes", "s", min=0.5, max=600.0)
+    lost_eph_m: float = _f(200.0, "mode LOST (and relocalisation) above this eph", "m", min=1.0, max=100000.0)
+    dead_reckoning_after_s: float = _f(3.0, "mode DEAD_RECKONING when no fix was fused for this long", "s", min=0.1, max=600.0)
+
+
+@dataclass(frozen=True, slots=True)
+class SmootherConfig:
+    """GTSAM fixed-lag smoother (optional)."""
+
+    enabled: bool = _f(False, "run the fixed-lag smoother instead of the EKF output")
+    lag_s: float = _f(8.0, "smoother lag", "s", min=1.0, max=60.0)
+    robust_kernel: str = _f("huber", "robust noise model of fix factors", choices=("huber", "cauchy", "none"))
+
+
+@dataclass(frozen=True, slots=True)
+class ReplayConfig:
+    """Offline replay settings (owned by the logs issue)."""
+
+    mode: str = _f("closed-loop", "search prior from the navigator or from the log's GPS", choices=("closed-loop", "open-loop"))
+    processing_latency_s: float = _f(0.1, "modelled per-frame processing latency", "s", min=0.0, max=10.0)
+    gps_denied_from_s: float = _f(math.inf, "ignore GPS after this time (inf: never)", "s", min=0.0)
+    frame_rate_hz: float = _f(5.0, "frames per second used from the video (0: every frame)", "Hz", min=0.0, max=120.0)
+
+
+@dataclass(frozen=True, slots=True)
+class LinkConfig:
+    """Autopilot link settings (owned by the autopilot issue)."""
+
+    profile: str = _f("ardupilot-gps", "how fbnav feeds the autopilot", choices=("ardupilot-gps", "ardupilot-extnav", "px4"))
+    gate_m: float = _f(15.0, "send positions only while eph_m is at or below this", "m", min=0.5, max=1000.0)
+    rate_hz: float = _f(5.0, "send rate", "Hz", min=1.0, max=50.0)
+    no_fix_timeout_s: float = _f(10.0, "leave the gate when no fix was accepted for this long", "s", min=0.5, max=600.0)
+
+
+@dataclass(frozen=True, slots=True)
+class FbnavConfig:
+    """The whole run configuration. ``seed`` seeds everything random in a run."""
+
+    seed: int = _f(0, "seed of every random choice in a run", "", min=0)
+    sensors: SensorConfig = field(default_factory=SensorConfig)
+    vision: VisionConfig = field(default_factory=VisionConfig)
+    gps: GpsConfig = field(default_factory=GpsConfig)
+    filter: FilterConfig = field(default_factory=FilterConfig)
+    smoother: SmootherConfig = field(default_factory=SmootherConfig)
+    replay: ReplayConfig = field(default_factory=ReplayConfig)
+    link: LinkConfig = field(default_factory=LinkConfig)
+
+
+def _coerce(section: str, name: str, value: Any, typ: Any, meta: dict[str, Any]) -> Any:
+    where = f"config {section}.{name}" if section else f"config {name}"
+    if typ is bool:
+        if not isinstance(value, bool):
+            raise ConfigError(f"{where}: expected true/false, got {value!r}")
+        return value
+    if typ is int:
+        if isinstance(value, bool) or not isinstance(value, int):
+            raise ConfigError(f"{where}: expected an integer, got {value!r}")
+    elif typ is float:
+        if isinstance(value, str) and value.strip().lower() in ("inf", "+inf"):
+            value = math.inf
+        if isinstance(value, bool) or not isinstance(value, int | float):
+            raise ConfigError(f"{where}: expected a number, got {value!r}")
+        value = float(value)
+        if math.isnan(value):
+            raise ConfigError(f"{where}: NaN is not a valid value")
+    elif typ is str:
+        if not isinstance(value, str):
+            raise ConfigError(f"{where}: expected a string, got {value!r}")
+    if "choices" in meta and value not in meta["choices"]:
+        raise ConfigError(f"{where}: {value!r} is not one of {', '.join(meta['choices'])}")
+    lo, hi = meta.get("min"), meta.get("max")
+    if lo is not None and value < lo:
+        raise ConfigError(f"{where}: {value} is below the minimum {lo}")
+    if hi is not None and value > hi:
+        raise ConfigError(f"{where}: {value} is above the maximum {hi}")
+    return value
+
+
+def _build(cls: Any, data: dict[str, Any], section: str) -> Any:
+    hints = get_type_hints(cls)
+    fields = {f.name: f for f in dataclasses.fields(cls)}
+    unknown = sorted(set(data) - set(fields))
+    if unknown:
+        where = f"[{section}]" if section else "top level"
+        raise ConfigError(f"config {where}: unknown key(s) {', '.join(unknown)}")
+    kwargs: dict[str, Any] = {}
+    for name, value in data.items():
+        typ = hints[name]
+        if dataclasses.is_dataclass(typ):
+            if not isinstance(value, dict):
+                raise ConfigError(f"config [{name}] must be a table")
+            kwargs[name] = _build(typ, value, name)
+        else:
+            kwargs[name] = _coerce(section, name, value, typ, dict(fields[name].metadata))
+    return cls(**kwargs)
+
+
+def config_from_mapping(data: dict[str, Any]) -> FbnavConfig:
+    """Validate a parsed TOML mapping into an :class:`FbnavConfig` (missing keys take defaults)."""
+    cfg: FbnavConfig = _build(FbnavConfig, data, "")
+    if cfg.vision.paper_canny_t1 >= cfg.vision.paper_canny_t2:
+        raise ConfigError("config vision.paper_canny_t1 must be below vision.paper_canny_t2")
+    return cfg
+
+
+def config_from_toml(text: str, source: str = "<config>") -> FbnavConfig:
+    """Parse and validate TOML text; ``source`` names the file in error messages."""
+    try:
+        data = tomllib.loads(text)
+    except tomllib.TOMLDecodeError as exc:
+        raise ConfigError(f"{source}: not valid TOML ({exc})") from None
+    try:
+        return config_from_mapping(data)
+    except ConfigError as exc:
+        raise ConfigError(f"{source}: {exc}") from None
+
+
+def override(cfg: FbnavConfig, dotted: str, value: Any) -> FbnavConfig:
+    """Return ``cfg`` with one ``section.key`` (or top-level key) replaced, validated."""
+    data = config_to_mapping(cfg)
+    parts = dotted.split(".")
+    target = data
+    for p in parts[:-1]:
+        if p not in target or not isinstance(target[p], dict):
+            raise ConfigError(f"config: no section {p!r}")
+        target = target[p]
+    target[parts[-1]] = value
+    return config_from_mapping(data)
+
+
+def config_to_mapping(cfg: Any) -> dict[str, Any]:
+    """Plain nested dict of a config dataclass."""
+    return {
+        f.name: config_to_mapping(getattr(cfg, f.name))
+        if dataclasses.is_dataclass(getattr(cfg, f.name))
+        else getattr(cfg, f.name)
+        for f in dataclasses.fields(cfg)
+    }
+
+
+def _toml_value(value: Any) -> str:
+    if isinstance(value, bool):
+        return "true" if value else "false"
+    if isinstance(value, float):
+        if math.isinf(value):
+            return "inf" if value > 0 else "-inf"
+        return repr(value)
+    if isinstance(value, int):
+        return str(value)
+    return '"' + str(value).replace("\\", "\\\\").replace('"', '\\"') + '"'
+
+
+def _field_comment(f: dataclasses.Field[Any]) -> str:
+    meta = f.metadata
+    bits = [str(meta.get("doc", ""))]
+    if meta.get("unit"):
+        bits.append(f"[{meta['unit']}]")
+    if "choices" in meta:
+        bits.append("one of: " + ", ".join(meta["choices"]))
+    return "# " + " ".join(b for b in bits if b)
+
+
+def config_to_toml(cfg: FbnavConfig) -> str:
+    """The effective configuration as commented TOML (``fbnav config show``); parses back equal."""
+    lines = ["# fbnav effective configuration", ""]
+    sections = []
+    for f in dataclasses.fields(cfg):
+        value = getattr(cfg, f.name)
+        if dataclasses.is_dataclass(value):
+            sections.append((f.name, value))
+        else:
+            lines += [_field_comment(f), f"{f.name} = {_toml_value(value)}"]
+    for name, section in sections:
+        lines += ["", f"[{name}]"]
+        doc = (type(section).__doc__ or "").strip().splitlines()[0]
+        lines.append(f"# {doc}")
+        for sf in dataclasses.fields(section):
+            lines += [_field_comment(sf), f"{sf.name} = {_toml_value(getattr(section, sf.name))}"]
+    return "\n".join(lines) + "\n"
