@@ -140,9 +140,8 @@ def _coerce(section: str, name: str, value: Any, typ: Any, meta: dict[str, Any])
         value = float(value)
         if math.isnan(value):
             raise ConfigError(f"{where}: NaN is not a valid value")
-    elif typ is str:
-        if not isinstance(value, str):
-            raise ConfigError(f"{where}: expected a string, got {value!r}")
+    elif typ is str and not isinstance(value, str):
+        raise ConfigError(f"{where}: expected a string, got {value!r}")
     if "choices" in meta and value not in meta["choices"]:
         raise ConfigError(f"{where}: {value!r} is not one of {', '.join(meta['choices'])}")
     lo, hi = meta.get("min"), meta.get("max")

@@ -126,13 +126,34 @@ class CameraModel:
         return xd, yd
 
     def _undistort_normalised(self, xd: FloatArray, yd: FloatArray) -> tuple[FloatArray, FloatArray]:
+        """Invert :meth:`_distort_normalised` by Newton's method (analytic 2x2 Jacobian).
+
+        Converges quadratically inside the lens's monotonic zone (round trip < 1e-9 normalised
+        units for ordinary lenses); a singular Jacobian (beyond the fold of a strong lens) takes no
+        step instead of producing NaN.
+        """
         if not self.has_distortion:
             return xd, yd
-        x, y = xd.copy(), yd.copy()
-        for _ in range(20):  # fixed-point iteration (as cv2.undistortPoints), converges for mild lenses
-            fx, fy = self._distort_normalised(x, y)
-            x = x - (fx - xd)
-            y = y - (fy - yd)
+        k1, k2, k3, p1, p2 = self.k1, self.k2, self.k3, self.p1, self.p2
+        x, y = np.array(xd, dtype=float, copy=True), np.array(yd, dtype=float, copy=True)
+        for _ in range(12):
+            r2 = x * x + y * y
+            radial = 1.0 + r2 * (k1 + r2 * (k2 + r2 * k3))
+            d_radial = k1 + r2 * (2.0 * k2 + 3.0 * r2 * k3)  # d radial / d r2
+            ex = x * radial + 2.0 * p1 * x * y + p2 * (r2 + 2.0 * x * x) - xd
+            ey = y * radial + p1 * (r2 + 2.0 * y * y) + 2.0 * p2 * x * y - yd
+            j11 = radial + 2.0 * x * x * d_radial + 2.0 * p1 * y + 6.0 * p2 * x
+            j22 = radial + 2.0 * y * y * d_radial + 6.0 * p1 * y + 2.0 * p2 * x
+            j12 = 2.0 * x * y * d_radial + 2.0 * p1 * x + 2.0 * p2 * y  # = j21
+            det = j11 * j22 - j12 * j12
+            ok = np.abs(det) > 1e-12
+            safe = np.where(ok, det, 1.0)
+            x = x - np.where(ok, (j22 * ex - j12 * ey) / safe, 0.0)
+            y = y - np.where(ok, (j11 * ey - j12 * ex) / safe, 0.0)
+            if float(np.max(np.abs(ex), initial=0.0)) < 1e-13 and float(
+                np.max(np.abs(ey), initial=0.0)
+            ) < 1e-13:
+                break
         return x, y
 
     def pixel_from_cam_point(self, p_cam: ArrayLike) -> tuple[FloatArray, BoolArray]:
@@ -279,7 +300,9 @@ def camera_from_toml(text: str, source: str = "<camera>") -> CameraModel:
         if "hfov_deg" in data:
             if "fx" in data or "fy" in data:
                 raise InputError(f"{source}: give either hfov_deg or fx/fy, not both")
-            return CameraModel.from_hfov(w, h, float(data["hfov_deg"]), **mount, **dist)
+            cam = CameraModel.from_hfov(w, h, float(data["hfov_deg"]), **mount, **dist)
+            centre = {k: float(data[k]) for k in ("cx", "cy") if k in data}
+            return replace(cam, **centre) if centre else cam  # type: ignore[arg-type]
         missing = [k for k in ("fx", "fy") if k not in data]
         if missing:
             raise InputError(f"{source}: camera needs fx and fy, or hfov_deg")

@@ -178,9 +178,10 @@ class MapTile:
             img, m = self._pyramid[-1]
             if min(img.shape[:2]) < 4:
                 break
+            # pyrDown keeps the even pixels: level-k pixel x sits at full-resolution x * 2**k.
+            # The mask goes through the same kernel: a pixel whose colour mixes in nodata is nodata.
             img2 = cv2.pyrDown(img)
-            m2 = cv2.resize(m, (img2.shape[1], img2.shape[0]), interpolation=cv2.INTER_AREA)
-            m2 = np.where(m2 == 255, 255, 0).astype(np.uint8)  # a pixel touching nodata is nodata
+            m2 = np.where(cv2.pyrDown(m) == 255, 255, 0).astype(np.uint8)
             self._pyramid.append((img2, m2))
         return self._pyramid[min(k, len(self._pyramid) - 1)]
 
@@ -211,6 +212,13 @@ class GeoMap:
         self.crs = crs
         self.tiles = list(tiles)
         self.ground_elevation_amsl_m = float(ground_elevation_amsl_m)
+        #: Where ``ground_elevation_amsl_m`` came from: "constructor" (given here), and from
+        #: :func:`vision.maps.load_map` "argument", "sidecar" (the map's JSON), "map.toml",
+        #: "builtin" (a documented built-in map) or "default" (nothing said: 0.0 assumed).
+        self.ground_elevation_source: str = "constructor"
+        #: Largest error (tile pixels) of the 4-corner homographies against the source's exact
+        #: georeference where a loader measured it (GeoTIFF in a non-conformal/rotated CRS), else 0.
+        self.georef_max_error_px: float = 0.0
         lats = np.concatenate([t.corners_latlon[:, 0] for t in self.tiles])
         lons = np.concatenate([t.corners_latlon[:, 1] for t in self.tiles])
         if origin_latlon is None:
@@ -309,12 +317,15 @@ class GeoMap:
                 continue
             k = max(0, int(math.floor(math.log2(max(gsd_m / t.gsd_m(), 1.0)))))
             img, mask = t.level(k)
-            scale = img.shape[1] / t.width
-            S = np.array([[scale, 0, 0.5 * scale - 0.5], [0, scale, 0.5 * scale - 0.5], [0, 0, 1]])
+            k = min(k, len(t._pyramid) - 1)  # level() stops early for tiny tiles
+            scale = 0.5**k  # pyrDown: level-k pixel x (centre) is full-resolution pixel x * 2**k
+            S = np.array([[scale, 0.0, 0.0], [0.0, scale, 0.0], [0.0, 0.0, 1.0]])
             H = S @ t.pixel_from_ne @ ne_from_crop
+            # Replicate the edge so pixels in the outer half-pixel of a tile are not blended with
+            # black (a dark line along every seam); the mask decides what is valid.
             warped = cv2.warpPerspective(
                 img, H, (width, height), flags=cv2.INTER_LINEAR | cv2.WARP_INVERSE_MAP,
-                borderMode=cv2.BORDER_CONSTANT, borderValue=(0, 0, 0),
+                borderMode=cv2.BORDER_REPLICATE,
             )
             wmask = cv2.warpPerspective(
                 mask, H, (width, height), flags=cv2.INTER_NEAREST | cv2.WARP_INVERSE_MAP,
@@ -339,6 +350,8 @@ class GeoMap:
             "origin_lat_deg": self.ltp.lat0_deg,
             "origin_lon_deg": self.ltp.lon0_deg,
             "ground_elevation_amsl_m": self.ground_elevation_amsl_m,
+            "ground_elevation_source": self.ground_elevation_source,
+            "georef_max_error_px": self.georef_max_error_px,
             "extent_north_m": n1 - n0,
             "extent_east_m": e1 - e0,
             "bounds_ne_m": [n0, n1, e0, e1],

@@ -1,0 +1,86 @@
+"""``fbnav demo``: the README's main job on the built-in procedural map (nothing from outside the repo).
+
+Simulates the ``demo_procedural`` benchmark scenario (or the given ``--map`` / ``--flight``), writes
+the scenario folder and a picture of one camera frame beside the reference view the map predicts,
+and reports which pipeline stages run. Stages that are not built yet are named, not faked.
+"""
+
+from __future__ import annotations
+
+import argparse
+import math
+import time
+from pathlib import Path
+
+import cv2
+import numpy as np
+
+from logs.commands.simulate import add_scenario_arguments, spec_from_args
+from logs.sim.scenario import benchmark_scenarios, load_scenario
+from logs.sim.simulate import (
+    SimulationPlan,
+    camera_source,
+    plan_simulation,
+    render_frames,
+    write_scenario,
+)
+from vision.render import render_reference_view
+from vision.simcam import CameraSource
+
+NOT_BUILT_YET = (
+    "vision localiser (issue: vision localiser)",
+    "EKF navigator replay and MCAP recording (issues: fusion, logs)",
+    "evaluation against truth (issue: logs)",
+)
+
+
+def add_parser(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
+    p = sub.add_parser("demo", help="simulate and run the pipeline on the built-in map (main job)")
+    add_scenario_arguments(p)
+    p.add_argument("--out", default="out/demo", help="output folder (default out/demo)")
+    p.add_argument("--quiet", action="store_true", help="no progress bar")
+    p.set_defaults(func=run)
+
+
+def comparison_picture(
+    plan: SimulationPlan, frame_index: int, path: Path, source: CameraSource | None = None
+) -> Path:
+    """Save the simulated camera frame beside the reference view rendered at the true pose."""
+    _, t, image, _ = next(render_frames(plan, source, range(frame_index, frame_index + 1)))
+    s = plan.trajectory.at(np.array([t]))
+    ref = render_reference_view(plan.geo_map, plan.camera, s.nav_R_body(0),
+                                (float(s.north_m[0]), float(s.east_m[0])), float(s.height_agl_m[0]))
+    ref_img = ref.image.copy()
+    ref_img[~ref.valid] = (ref_img[~ref.valid] // 3) + 60
+    canvas = np.hstack([image, np.full((image.shape[0], 8, 3), 255, np.uint8), ref_img])
+    for text, x in (("simulated camera (appearance: " + plan.spec.appearance + ")", 10),
+                    ("reference view from the map", image.shape[1] + 18)):
+        cv2.putText(canvas, text, (x, 24), cv2.FONT_HERSHEY_SIMPLEX, 0.6, (0, 0, 0), 3, cv2.LINE_AA)
+        cv2.putText(canvas, text, (x, 24), cv2.FONT_HERSHEY_SIMPLEX, 0.6, (255, 255, 255), 1, cv2.LINE_AA)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    cv2.imwrite(str(path), canvas)
+    return path
+
+
+def run(args: argparse.Namespace) -> int:
+    started = time.perf_counter()
+    base = load_scenario(benchmark_scenarios()["demo_procedural"])
+    spec = spec_from_args(args, base=base)
+    print(f"fbnav demo: simulating scenario {spec.name!r} over {spec.map} "
+          f"({'flight ' + spec.flight if spec.flight else spec.pattern}, appearance {spec.appearance}, "
+          f"seed {spec.seed})")
+    plan = plan_simulation(spec)
+    source = camera_source(plan)
+    out = write_scenario(plan, args.out, progress=not args.quiet, source=source)
+    picture = comparison_picture(plan, plan.frame_t_s.size // 3, out / "frame_vs_reference.png",
+                                 source)
+    print(f"  {plan.frame_t_s.size} frames, {plan.trajectory.duration_s:.0f} s, path "
+          f"{plan.trajectory.path_length_m():.0f} m, GPS denied from "
+          f"{'never' if math.isinf(spec.gps_denied_from_s) else f'{spec.gps_denied_from_s:.0f} s'}")
+    print(f"  frames with >= 80 % of the footprint on valid imagery: {100 * plan.usable_fraction:.1f} %")
+    print(f"  scenario folder: {out} (telemetry.tlog, video.mp4, frames.csv, camera.toml, truth.csv, "
+          "scenario.json)")
+    print(f"  picture: {picture}")
+    print("  stages not built yet: " + "; ".join(NOT_BUILT_YET))
+    print(f"  done in {time.perf_counter() - started:.1f} s")
+    return 0
