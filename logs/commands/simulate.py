@@ -69,10 +69,8 @@ def spec_from_args(args: argparse.Namespace, base: ScenarioSpec | None = None) -
         value = getattr(args, flag, None)
         if value is not None:
             changes[name] = value
-    if "flight" in changes:
-        changes["pattern"] = spec.pattern
-    if "pattern" in changes:
-        changes["flight"] = None
+    if getattr(args, "pattern", None) is not None:
+        changes["flight"] = None  # an explicit pattern replaces the scenario's real flight
     if getattr(args, "wind", None):
         changes["wind_n_mps"], changes["wind_e_mps"] = parse_pair(args.wind, "--wind")
     if changes and "name" not in changes and not args.scenario:

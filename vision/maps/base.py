@@ -313,32 +313,37 @@ class GeoMap:
         for t in self.tiles:
             if t.is_gap:
                 continue
-            if not self._box_overlaps(t, north_min_m, north_max_m, east_min_m, east_max_m):
+            # Warp only the tile's own bounding box inside the crop (the rest would be border).
+            ij = raster.pixel_from_ne(t.corners_ne())
+            i0 = max(int(math.floor(ij[:, 0].min())) - 1, 0)
+            i1 = min(int(math.ceil(ij[:, 0].max())) + 2, width)
+            j0 = max(int(math.floor(ij[:, 1].min())) - 1, 0)
+            j1 = min(int(math.ceil(ij[:, 1].max())) + 2, height)
+            if i0 >= i1 or j0 >= j1:
                 continue
             k = max(0, int(math.floor(math.log2(max(gsd_m / t.gsd_m(), 1.0)))))
             img, mask = t.level(k)
             k = min(k, len(t._pyramid) - 1)  # level() stops early for tiny tiles
             scale = 0.5**k  # pyrDown: level-k pixel x (centre) is full-resolution pixel x * 2**k
             S = np.array([[scale, 0.0, 0.0], [0.0, scale, 0.0], [0.0, 0.0, 1.0]])
-            H = S @ t.pixel_from_ne @ ne_from_crop
+            T = np.array([[1.0, 0.0, i0], [0.0, 1.0, j0], [0.0, 0.0, 1.0]])
+            H = S @ t.pixel_from_ne @ ne_from_crop @ T
+            size = (i1 - i0, j1 - j0)
             # Replicate the edge so pixels in the outer half-pixel of a tile are not blended with
             # black (a dark line along every seam); the mask decides what is valid.
             warped = cv2.warpPerspective(
-                img, H, (width, height), flags=cv2.INTER_LINEAR | cv2.WARP_INVERSE_MAP,
+                img, H, size, flags=cv2.INTER_LINEAR | cv2.WARP_INVERSE_MAP,
                 borderMode=cv2.BORDER_REPLICATE,
             )
             wmask = cv2.warpPerspective(
-                mask, H, (width, height), flags=cv2.INTER_NEAREST | cv2.WARP_INVERSE_MAP,
+                mask, H, size, flags=cv2.INTER_NEAREST | cv2.WARP_INVERSE_MAP,
                 borderMode=cv2.BORDER_CONSTANT, borderValue=0,
             ) > 0
-            take = wmask & ~valid
-            out[take] = warped[take]
-            valid |= take
+            sub_valid = valid[j0:j1, i0:i1]
+            take = wmask & ~sub_valid
+            np.copyto(out[j0:j1, i0:i1], warped, where=take[..., None])
+            sub_valid |= take
         return raster
-
-    def _box_overlaps(self, t: MapTile, n0: float, n1: float, e0: float, e1: float) -> bool:
-        c = t.corners_ne()
-        return not (c[:, 0].max() < n0 or c[:, 0].min() > n1 or c[:, 1].max() < e0 or c[:, 1].min() > e1)
 
     def describe(self) -> dict[str, object]:
         """Extent, origin, tiles and gaps as plain data (for ``fbnav map info``)."""
