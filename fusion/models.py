@@ -1,0 +1,276 @@
+"""Measurement models of the navigation EKF: one per source, each giving ``(z, h(x), H, R)``.
+
+Every model is a frozen dataclass holding its observation ``z`` and noise covariance ``R`` (in the
+measurement's own order and units) and three methods over the EKF state ``x`` (order of
+:data:`fusion.ekf.STATE_NAMES`) and the inputs ``u`` held at the measurement time:
+
+- ``h(x, u)``          predicted observation,
+- ``jacobian(x, u)``   ``H = dh/dx`` (m×6),
+- ``residual(z, hx)``  ``z − hx`` with angle components wrapped to [−π, π).
+
+:func:`linearise` returns the four as one tuple. Sources:
+
+===================  ================================  =====================================
+ source               z                                 R
+===================  ================================  =====================================
+ ``vision``           (north_m, east_m[, yaw_rad])      the fix's own 2×2 or 3×3 covariance
+ ``gps``              (north_m, east_m) in the map LTP  σ² I, σ = h_acc or HDOP × UERE
+ ``gps_velocity``     (v_n, v_e) m/s                    σ_v² I
+===================  ================================  =====================================
+
+The vision yaw is the solved **true** yaw; the filter predicts it as ``ahrs_yaw − heading_bias``
+(the AHRS yaw at the image's capture time is stored in the model), so ``H`` has −1 on the bias.
+
+Input noise in measurements. The AHRS yaw noise and the airspeed noise are not states (see
+:mod:`fusion.ekf`), so a measurement predicted from them carries their error: the vision yaw adds
+the AHRS yaw variance, the GPS velocity adds the velocity error the airspeed and yaw noise cause.
+Those errors are correlated over ``INPUT_CORRELATION_S``; measurements spaced ``Δt`` apart would
+be fused as if independent, so that part of ``R`` is inflated by ``coth(Δt / 2τ)``
+(:func:`correlated_inflation`), the variance factor under which equally spaced samples of a
+first-order Gauss–Markov error average like independent ones (≈ 2τ/Δt for Δt ≪ τ, → 1 for
+Δt ≫ τ).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from typing import ClassVar, Protocol
+
+import numpy as np
+
+from fusion.config import GpsConfig, SensorConfig
+from fusion.ekf import INPUT_CORRELATION_S, IX_BIAS, IX_SCALE, STATE_DIM, ProcessInputs
+from fusion.errors import InputError
+from fusion.geodesy import LocalTangentPlane
+from fusion.rotations import wrap_pi
+from fusion.types import FloatArray, GpsSample, VisionFix
+
+ASSUMED_HDOP = 2.0
+"""HDOP assumed for a GPS sample that reports neither ``h_acc_m`` nor ``hdop`` (conservative)."""
+GPS_VELOCITY_SIGMA_MPS = 0.5
+"""1-σ per-axis GPS velocity error (GpsSample carries no velocity accuracy)."""
+
+SOURCE_VISION = "vision"
+SOURCE_GPS = "gps"
+SOURCE_GPS_VELOCITY = "gps_velocity"
+SOURCE_VISION_RESET = "vision_reset"
+SOURCE_GPS_RESET = "gps_reset"
+
+
+def _frozen(a: FloatArray) -> FloatArray:
+    a.setflags(write=False)
+    return a
+
+
+_H_POSITION = _frozen(np.eye(2, STATE_DIM))
+_H_POSE = _frozen(np.array([[1.0, 0, 0, 0, 0, 0], [0, 1.0, 0, 0, 0, 0], [0, 0, 0, 0, -1.0, 0]]))
+
+
+class MeasurementModel(Protocol):
+    """What :meth:`fusion.ekf.Ekf.update` needs from a measurement (read-only attributes)."""
+
+    @property
+    def t_s(self) -> float: ...
+
+    @property
+    def source(self) -> str: ...
+
+    @property
+    def z(self) -> FloatArray: ...
+
+    @property
+    def R(self) -> FloatArray: ...
+
+    def h(self, x: FloatArray, u: ProcessInputs | None) -> FloatArray: ...
+
+    def jacobian(self, x: FloatArray, u: ProcessInputs | None) -> FloatArray: ...
+
+    def residual(self, z: FloatArray, hx: FloatArray) -> FloatArray: ...
+
+
+@dataclass(frozen=True, slots=True, eq=False)
+class PositionMeasurement:
+    """A horizontal position ``z = (north_m, east_m)`` with 2×2 covariance ``R`` (m²)."""
+
+    t_s: float
+    source: str
+    z: FloatArray
+    R: FloatArray
+    position_only: ClassVar[bool] = True
+
+    def h(self, x: FloatArray, u: ProcessInputs | None) -> FloatArray:
+        return x[:2].copy()
+
+    def jacobian(self, x: FloatArray, u: ProcessInputs | None) -> FloatArray:
+        return _H_POSITION
+
+    def residual(self, z: FloatArray, hx: FloatArray) -> FloatArray:
+        return np.subtract(z, hx)
+
+
+@dataclass(frozen=True, slots=True, eq=False)
+class PoseMeasurement:
+    """Position and true yaw ``z = (north_m, east_m, yaw_rad)`` with a joint 3×3 ``R``.
+
+    ``ahrs_yaw_rad`` is the AHRS yaw at the measurement time; ``h = (n, e, ahrs_yaw − bias)``.
+    """
+
+    t_s: float
+    source: str
+    z: FloatArray
+    R: FloatArray
+    ahrs_yaw_rad: float
+
+    def h(self, x: FloatArray, u: ProcessInputs | None) -> FloatArray:
+        return np.array([x[0], x[1], wrap_pi(self.ahrs_yaw_rad - x[IX_BIAS])])
+
+    def jacobian(self, x: FloatArray, u: ProcessInputs | None) -> FloatArray:
+        return _H_POSE
+
+    def residual(self, z: FloatArray, hx: FloatArray) -> FloatArray:
+        r = np.subtract(z, hx)
+        r[2] = wrap_pi(r[2])
+        return r
+
+
+@dataclass(frozen=True, slots=True, eq=False)
+class VelocityMeasurement:
+    """A horizontal ground velocity ``z = (v_n, v_e)`` (m/s), predicted from airspeed, yaw, wind."""
+
+    t_s: float
+    source: str
+    z: FloatArray
+    R: FloatArray
+
+    @staticmethod
+    def _need(u: ProcessInputs | None) -> ProcessInputs:
+        if u is None:
+            raise InputError("velocity measurement: no attitude/air-data inputs to predict it")
+        return u
+
+    def h(self, x: FloatArray, u: ProcessInputs | None) -> FloatArray:
+        u = self._need(u)
+        psi = u.yaw_ahrs_rad - x[IX_BIAS]
+        a = x[IX_SCALE] * u.tas_mps * math.cos(u.pitch_rad)
+        return np.array([a * math.cos(psi) + x[2], a * math.sin(psi) + x[3]])
+
+    def jacobian(self, x: FloatArray, u: ProcessInputs | None) -> FloatArray:
+        u = self._need(u)
+        psi = u.yaw_ahrs_rad - x[IX_BIAS]
+        vh = u.tas_mps * math.cos(u.pitch_rad)
+        c, s = math.cos(psi), math.sin(psi)
+        H = np.zeros((2, STATE_DIM))
+        H[0, 2] = H[1, 3] = 1.0
+        H[0, IX_BIAS] = x[IX_SCALE] * vh * s
+        H[1, IX_BIAS] = -x[IX_SCALE] * vh * c
+        H[0, IX_SCALE] = vh * c
+        H[1, IX_SCALE] = vh * s
+        return H
+
+    def residual(self, z: FloatArray, hx: FloatArray) -> FloatArray:
+        return np.subtract(z, hx)
+
+
+AnyMeasurement = PositionMeasurement | PoseMeasurement | VelocityMeasurement
+
+
+def linearise(
+    model: MeasurementModel, x: FloatArray, u: ProcessInputs | None
+) -> tuple[FloatArray, FloatArray, FloatArray, FloatArray]:
+    """``(z, h(x), H, R)`` of ``model`` at state ``x``."""
+    return model.z, model.h(x, u), model.jacobian(x, u), model.R
+
+
+# --------------------------------------------------------------------------------------------------
+# Constructors per source
+# --------------------------------------------------------------------------------------------------
+
+
+def correlated_inflation(interval_s: float, correlation_s: float = INPUT_CORRELATION_S) -> float:
+    """``coth(Δt / 2τ)`` (≥ 1; 1 for the first sample, ``interval_s = inf``), see module doc."""
+    if not interval_s > 0.0:
+        raise InputError(f"measurement interval {interval_s} s must be positive")
+    r = interval_s / (2.0 * correlation_s)
+    return 1.0 if r > 20.0 else 1.0 / math.tanh(r)
+
+
+def input_velocity_covariance(u: ProcessInputs, sensors: SensorConfig) -> FloatArray:
+    """2×2 covariance (m²/s²) of the predicted ground velocity from airspeed and AHRS yaw noise.
+
+    Evaluated along the uncorrected AHRS yaw with unit airspeed scale, so it depends on the inputs
+    only (a few degrees of bias or percent of scale do not matter for a noise level, and the
+    measurement stays the same when it is re-applied on a replay).
+    """
+    along = np.array([math.cos(u.yaw_ahrs_rad), math.sin(u.yaw_ahrs_rad)])
+    cross = np.array([-along[1], along[0]])
+    cos_pitch = math.cos(u.pitch_rad)
+    var_along = (cos_pitch * sensors.airspeed_sigma_mps) ** 2
+    var_cross = (cos_pitch * u.tas_mps * math.radians(sensors.yaw_sigma_deg)) ** 2
+    return var_along * np.outer(along, along) + var_cross * np.outer(cross, cross)
+
+
+def vision_fix_measurement(
+    fix: VisionFix, ahrs_yaw_rad: float, ahrs_yaw_var_rad2: float = 0.0
+) -> PositionMeasurement | PoseMeasurement:
+    """The joint N/E/yaw measurement of a fix (3×3 ``R``) or its N/E measurement when yaw is absent.
+
+    ``ahrs_yaw_rad`` is the (uncorrected) AHRS yaw at the fix's capture time ``fix.t_s``;
+    ``ahrs_yaw_var_rad2`` its error variance (already inflated for correlation), added to the
+    yaw variance of ``R`` because ``h`` is computed from it.
+    """
+    if fix.yaw_rad is None:
+        z = np.array([fix.north_m, fix.east_m])
+        return PositionMeasurement(fix.t_s, SOURCE_VISION, _frozen(z), fix.covariance)
+    if not (math.isfinite(ahrs_yaw_rad) and math.isfinite(ahrs_yaw_var_rad2)):
+        raise InputError(f"vision fix at t={fix.t_s}: AHRS yaw {ahrs_yaw_rad} is not finite")
+    if ahrs_yaw_var_rad2 < 0.0:
+        raise InputError(f"vision fix at t={fix.t_s}: negative AHRS yaw variance")
+    z = np.array([fix.north_m, fix.east_m, wrap_pi(fix.yaw_rad)])
+    R = np.array(fix.covariance, dtype=float)
+    R[2, 2] += ahrs_yaw_var_rad2
+    return PoseMeasurement(fix.t_s, SOURCE_VISION, _frozen(z), _frozen(R), float(ahrs_yaw_rad))
+
+
+def gps_horizontal_sigma_m(sample: GpsSample, gps: GpsConfig) -> float:
+    """1-σ horizontal GPS error (m): ``h_acc_m`` when reported, else HDOP × UERE.
+
+    Without either, ``ASSUMED_HDOP`` × UERE (a documented, conservative assumption).
+    """
+    if sample.h_acc_m is not None:
+        return float(sample.h_acc_m)
+    hdop = sample.hdop if sample.hdop is not None else ASSUMED_HDOP
+    return float(hdop * gps.uere_m)
+
+
+def gps_position_measurement(
+    sample: GpsSample, ltp: LocalTangentPlane, gps: GpsConfig
+) -> PositionMeasurement:
+    """GPS lat/lon converted to the map's NED frame (pymap3d), ``R = σ² I`` (see above)."""
+    n, e, _ = ltp.ned_from_geodetic(sample.lat_deg, sample.lon_deg)
+    z = np.array([float(n), float(e)])
+    if not np.all(np.isfinite(z)):
+        raise InputError(f"GPS sample at t={sample.t_s}: position not convertible to the map frame")
+    sigma = gps_horizontal_sigma_m(sample, gps)
+    return PositionMeasurement(sample.t_s, SOURCE_GPS, _frozen(z), _frozen(np.eye(2) * sigma * sigma))
+
+
+def gps_velocity_measurement(
+    sample: GpsSample,
+    input_cov: FloatArray | None = None,
+    sigma_mps: float = GPS_VELOCITY_SIGMA_MPS,
+) -> VelocityMeasurement | None:
+    """The GPS ground velocity as a measurement, or ``None`` when the sample carries none.
+
+    ``R = σ² I + input_cov``; pass :func:`input_velocity_covariance` (times
+    :func:`correlated_inflation`) as ``input_cov`` for the prediction's own input noise.
+    """
+    if sample.vel_n_mps is None or sample.vel_e_mps is None:
+        return None
+    if not (math.isfinite(sigma_mps) and sigma_mps > 0.0):
+        raise InputError(f"GPS velocity sigma {sigma_mps} m/s must be positive")
+    z = np.array([sample.vel_n_mps, sample.vel_e_mps])
+    R = np.eye(2) * sigma_mps * sigma_mps
+    if input_cov is not None:
+        R = R + np.asarray(input_cov, dtype=float)
+    return VelocityMeasurement(sample.t_s, SOURCE_GPS_VELOCITY, _frozen(z), _frozen(R))
