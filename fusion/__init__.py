@@ -12,5 +12,15 @@ mcap. It owns the contracts every other part shares:
 - :mod:`fusion.geodesy`    lat/lon <-> local NED through pymap3d;
 - :mod:`fusion.rotations`  aerospace ZYX Euler angles <-> ``nav_R_body``.
 
+and the estimator:
+
+- :mod:`fusion.ekf`        state, process model and noise, the production EKF step;
+- :mod:`fusion.models`     one measurement model per source (vision fix, GPS position/velocity);
+- :mod:`fusion.gating`     Mahalanobis gate, the diagnostics record, sustained-rejection detection;
+- :mod:`fusion.history`    state history and re-propagation for fixes fused at capture time;
+- :mod:`fusion.navigator`  the embedded step API (``Navigator.step(sample) -> NavSolution``);
+- :mod:`fusion.filterpy_ref` the same filter through filterpy (the reference implementation);
+- :mod:`fusion.bench`      ``fbnav bench filter``.
+
 Frames and units are fixed once in ``docs/conventions.md``.
 """

@@ -520,3 +520,32 @@ def test_real_turku_tiles_render_with_the_missing_tile_as_a_gap(shared_data) -> 
     assert not view.valid[gap].any()
     assert view.valid[imagery].all()
     assert view.image[imagery].std() > 5.0  # real texture, not a blank
+
+
+def test_simulated_camera_agrees_with_reference_renderer_at_appearance_same() -> None:
+    """The two independent renderers (ray caster vs one homography) agree within interpolation error."""
+    from fusion.rotations import nav_R_body_from_euler
+    from vision.camera import CameraModel
+    from vision.maps import procedural_map
+    from vision.render import render_reference_view
+    from vision.simcam import CameraSource, SimulatedCamera
+
+    geo_map = procedural_map(seed=4, size_m=(600.0, 600.0), gsd_m=0.5)
+    camera = CameraModel.default()
+    source = CameraSource.build(geo_map, "same", seed=0)
+    simcam = SimulatedCamera(camera, source, supersample=1)
+    diffs = []
+    for roll, pitch, yaw in ((0.0, 0.0, 0.3), (0.35, 0.05, 2.0), (-0.2, -0.08, -1.2)):
+        R = nav_R_body_from_euler(roll, pitch, yaw)
+        sim, sim_valid = simcam.render(R, (10.0, -20.0), 90.0, np.random.default_rng(0))
+        ref = render_reference_view(geo_map, camera, R, (10.0, -20.0), 90.0, gsd_m=geo_map.gsd_m)
+        both = sim_valid & ref.valid
+        assert both.mean() > 0.5
+        # compare on the near half of the image, where both sample the map at full resolution
+        both[: camera.height // 2] = False
+        d = np.abs(sim.astype(float) - ref.image.astype(float)).mean(axis=2)[both]
+        diffs.append(float(np.median(d)))
+        assert np.percentile(d, 90) < 6.0, (roll, pitch, yaw, np.percentile(d, 90))
+    # two bilinear resamplings of a textured map differ by about a grey level; a 0.5 m pose error
+    # (a third of a pixel on the ground here) already gives a median of 2.7 and a 90th percentile of 13
+    assert max(diffs) < 1.5, diffs
