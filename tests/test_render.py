@@ -547,5 +547,5 @@ def test_simulated_camera_agrees_with_reference_renderer_at_appearance_same() ->
         diffs.append(float(np.median(d)))
         assert np.percentile(d, 90) < 6.0, (roll, pitch, yaw, np.percentile(d, 90))
     # two bilinear resamplings of a textured map differ by about a grey level; a 0.5 m pose error
-    # (a third of a pixel on the ground here) already gives a median of 2.7 and a 90th percentile of 13
+    # (one map pixel here) already gives a median of 2.7 and a 90th percentile of 13
     assert max(diffs) < 1.5, diffs

@@ -64,7 +64,11 @@ class ScenarioSpec:
     wind_e_mps: float = _f(0.0, "wind east (air-mass velocity)")
     gust_sigma_mps: float = _f(0.0, "gust 1-sigma on top of the mean wind")
     airspeed_mps: float = _f(20.0, "pattern true airspeed")
-    bank_deg: float = _f(25.0, "pattern coordinated-turn bank")
+    bank_deg: float = _f(30.0, "pattern bank limit (coordinated turns)")
+    leg_length_m: float = _f(350.0, "racetrack / lawnmower leg length over the ground")
+    spacing_m: float = _f(150.0, "racetrack / lawnmower leg spacing over the ground")
+    n_legs: int = _f(4, "lawnmower legs per sweep (even)")
+    l1_m: float = _f(60.0, "L1 guidance look-ahead of the simulated autopilot")
     turbulence_deg: float = _f(0.0, "pattern attitude turbulence 1-sigma")
     appearance: str = _f("perturbed", "camera vs reference appearance change: same, mild, perturbed, hard")
     gps_denied_from_s: float = _f(math.inf, "GPS denied from this time (inf: never)")
@@ -88,6 +92,8 @@ class ScenarioSpec:
             "duration_s": self.duration_s > 0, "agl_m": self.agl_m > 0,
             "frame_rate_hz": 0 < self.frame_rate_hz <= 60, "airspeed_mps": 5 <= self.airspeed_mps <= 80,
             "bank_deg": 0 < self.bank_deg < 70, "attitude_noise_deg": self.attitude_noise_deg >= 0,
+            "leg_length_m": self.leg_length_m > 0, "spacing_m": self.spacing_m > 0,
+            "n_legs": self.n_legs >= 2 and self.n_legs % 2 == 0, "l1_m": self.l1_m > 0,
             "yaw_noise_deg": self.yaw_noise_deg >= 0, "airspeed_noise_mps": self.airspeed_noise_mps >= 0,
             "airspeed_scale": 0.5 < self.airspeed_scale < 1.5, "seed": self.seed >= 0,
             "gust_sigma_mps": self.gust_sigma_mps >= 0, "gps_denied_from_s": self.gps_denied_from_s >= 0,

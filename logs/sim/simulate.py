@@ -42,6 +42,7 @@ from tqdm import tqdm
 
 from fusion.errors import InputError
 from fusion.rotations import nav_R_body_from_euler
+from logs.sim.guidance import guided
 from logs.sim.placement import USABLE_VALID_FRACTION, Placement, place_on_map
 from logs.sim.scenario import ScenarioSpec
 from logs.sim.sensors import SensorSpec, SimulatedSensors, simulate_sensors
@@ -102,7 +103,15 @@ def _trajectory(spec: ScenarioSpec, ground_elevation_amsl_m: float) -> Trajector
             height_agl_m=spec.agl_m, flatten=spec.flatten_altitude,
             ground_elevation_amsl_m=ground_elevation_amsl_m, t_end_s=t_end,
         )
-    return synthetic(
+    if spec.pattern in ("racetrack", "lawnmower"):
+        return guided(
+            spec.pattern, spec.duration_s, airspeed_mps=spec.airspeed_mps, height_agl_m=spec.agl_m,
+            ground_elevation_amsl_m=ground_elevation_amsl_m, bank_deg=spec.bank_deg,
+            wind_ne_mps=wind, gust_sigma_mps=spec.gust_sigma_mps, turbulence_deg=spec.turbulence_deg,
+            leg_length_m=spec.leg_length_m, spacing_m=spec.spacing_m, n_legs=spec.n_legs,
+            seed=sub_seed(spec.seed, "trajectory"), l1_m=spec.l1_m,
+        )
+    return synthetic(  # orbit: a constant-bank turn in the air mass
         spec.pattern,  # type: ignore[arg-type]
         spec.duration_s, airspeed_mps=spec.airspeed_mps, height_agl_m=spec.agl_m,
         ground_elevation_amsl_m=ground_elevation_amsl_m, bank_deg=spec.bank_deg,
