@@ -1,21 +1,30 @@
 """``fbnav demo``: the README's main job on the built-in procedural map (nothing from outside the repo).
 
-Simulates the ``demo_procedural`` benchmark scenario (or the given ``--map`` / ``--flight``), writes
-the scenario folder and a picture of one camera frame beside the reference view the map predicts,
-and reports which pipeline stages run. Stages that are not built yet are named, not faked.
+1. simulates the ``demo_procedural`` benchmark scenario (or the given ``--map`` / ``--flight``):
+   telemetry, camera video, ground truth;
+2. replays it closed loop — vision fixes from the robust localiser fused with airspeed-heading dead
+   reckoning in the EKF, GPS denied part-way — recording everything to ``run.mcap``; the replay
+   reads only what a real flight has (never truth.csv or scenario.json);
+3. evaluates the recording against the simulator's truth: ``evaluation.json`` and ``evaluation.png``;
+4. saves a picture of one camera frame beside the reference view the map predicts.
 """
 
 from __future__ import annotations
 
 import argparse
+import json
 import math
 import time
 from pathlib import Path
+from typing import Any
 
 import cv2
 import numpy as np
 
+from logs.commands.config_cmd import load_config_file
 from logs.commands.simulate import add_scenario_arguments, spec_from_args
+from logs.evaluate import evaluate, plot
+from logs.replay import ReplayInputs, replay
 from logs.sim.scenario import benchmark_scenarios, load_scenario
 from logs.sim.simulate import (
     SimulationPlan,
@@ -27,19 +36,36 @@ from logs.sim.simulate import (
 from vision.render import render_reference_view
 from vision.simcam import CameraSource
 
-NOT_BUILT_YET = (
-    "vision localiser (issue: vision localiser)",
-    "EKF navigator replay and MCAP recording (issues: fusion, logs)",
-    "evaluation against truth (issue: logs)",
-)
-
-
 def add_parser(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
     p = sub.add_parser("demo", help="simulate and run the pipeline on the built-in map (main job)")
     add_scenario_arguments(p)
     p.add_argument("--out", default="out/demo", help="output folder (default out/demo)")
+    p.add_argument("--config", help="run configuration TOML (fbnav config show)")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
     p.set_defaults(func=run)
+
+
+def headline(figures: dict[str, Any]) -> str:
+    """The demo's headline numbers as a few lines of text."""
+    def stat(d: Any) -> str:
+        if not isinstance(d, dict) or d.get("mean") is None:
+            return "n/a"
+        return f"mean {d['mean']:.2f} m, p95 {d['p95']:.2f} m, max {d['max']:.2f} m"
+
+    lines = ["  headline (simulated):"]
+    lines.append(f"    navigation error, whole run: {stat(figures.get('horizontal_error_m'))}")
+    after = figures.get("after_gps_lost")
+    if isinstance(after, dict):
+        lines.append(f"    navigation error after GPS loss: {stat(after.get('horizontal_error_m'))}")
+    dr = figures.get("dead_reckoning_after_gps_lost_error_m")
+    if dr is not None:
+        lines.append(f"    pure dead reckoning after GPS loss (no vision): {stat(dr)}")
+    for key, label in (("nees_95_coverage", "truth inside the 95 % ellipse"),
+                       ("vision_fix_rate", "vision fix rate")):
+        value = figures.get(key)
+        if isinstance(value, int | float):
+            lines.append(f"    {label}: {100 * value:.1f} %")
+    return "\n".join(lines)
 
 
 def comparison_picture(
@@ -74,6 +100,16 @@ def run(args: argparse.Namespace) -> int:
     out = write_scenario(plan, args.out, progress=not args.quiet, source=source)
     picture = comparison_picture(plan, plan.frame_t_s.size // 3, out / "frame_vs_reference.png",
                                  source)
+    del source
+    config = load_config_file(args.config)
+    print("fbnav demo: replaying closed loop (vision + EKF), GPS denied from "
+          f"{spec.gps_denied_from_s:g} s")
+    run_mcap = out / "run.mcap"
+    result = replay(ReplayInputs.scenario(out, spec.map, spec.video_clock_offset_s), config, run_mcap,
+                    geo_map=plan.geo_map, progress=not args.quiet)
+    figures = evaluate(run_mcap, out / "truth.csv")
+    (out / "evaluation.json").write_text(json.dumps(figures, indent=2) + "\n", encoding="utf-8")
+    png = plot(run_mcap, out / "truth.csv", out / "evaluation.png", geo_map=plan.geo_map)
     print(f"  {plan.frame_t_s.size} frames, {plan.trajectory.duration_s:.0f} s, path "
           f"{plan.trajectory.path_length_m():.0f} m, GPS denied from "
           f"{'never' if math.isinf(spec.gps_denied_from_s) else f'{spec.gps_denied_from_s:.0f} s'}")
@@ -81,6 +117,8 @@ def run(args: argparse.Namespace) -> int:
     print(f"  scenario folder: {out} (telemetry.tlog, video.mp4, frames.csv, camera.toml, truth.csv, "
           "scenario.json)")
     print(f"  picture: {picture}")
-    print("  stages not built yet: " + "; ".join(NOT_BUILT_YET))
+    print(f"  recording: {run_mcap} (open it in Foxglove); evaluation: {out / 'evaluation.json'}, {png}")
+    print(headline(figures))
+    del result
     print(f"  done in {time.perf_counter() - started:.1f} s")
     return 0
