@@ -32,7 +32,6 @@ from dataclasses import dataclass
 
 import numpy as np
 from numpy.typing import NDArray
-from scipy.signal import fftconvolve
 
 from fusion.errors import InputError, MapError
 from fusion.rotations import nav_R_body_from_euler
@@ -172,6 +171,8 @@ def _best_translations(
     n_m = m_hi - m_lo + 1
     win = _window(raster.valid, (int(m_lo[0]), int(m_lo[1])),
                   (int(n_m[0]) + kshape[0] - 1, int(n_m[1]) + kshape[1] - 1))
+    from scipy.signal import fftconvolve  # imported here: scipy.signal takes ~1.5 s to import
+
     score = fftconvolve(win, kernel[::-1, ::-1], mode="valid")  # = correlation, shape n_m
     flat = np.argsort(score, axis=None)[::-1][:keep]
     out = []

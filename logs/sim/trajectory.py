@@ -28,7 +28,6 @@ from typing import TYPE_CHECKING, Literal
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
-from scipy.signal import lfilter
 
 from fusion.errors import InputError, MissingStreamError
 from fusion.kinematics import ISA_G_MPS2, ground_velocity_ne, tas_from_eas
@@ -200,6 +199,8 @@ def gauss_markov(n: int, dt_s: float, sigma: float, tau_s: float,
     """
     if sigma == 0.0 or n == 0:
         return np.zeros(n)
+    from scipy.signal import lfilter  # imported here: scipy.signal takes ~1.5 s to import
+
     a = math.exp(-dt_s / tau_s)
     burn = int(math.ceil(10.0 * tau_s / dt_s))
     w = rng.standard_normal(n + burn) * sigma * math.sqrt((1.0 - a * a) ** 3 / (1.0 + a * a))
