@@ -7,7 +7,7 @@ import json
 import os
 
 
-def add_parser(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
+def add_parser(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
     p = sub.add_parser("bench", help="speed benchmarks")
     bsub = p.add_subparsers(dest="bench_command", metavar="WHAT", required=True)
     f = bsub.add_parser("filter", help="one EKF predict + gated 2-D update: production vs filterpy")

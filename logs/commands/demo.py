@@ -36,7 +36,7 @@ from logs.sim.simulate import (
 from vision.render import render_reference_view
 from vision.simcam import CameraSource
 
-def add_parser(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
+def add_parser(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
     p = sub.add_parser("demo", help="simulate and run the pipeline on the built-in map (main job)")
     add_scenario_arguments(p)
     p.add_argument("--out", default="out/demo", help="output folder (default out/demo)")

@@ -131,7 +131,7 @@ def read_track(path: str | Path, geo_map: GeoMap) -> Track:
     raise InputError(f"{p}: unknown track type {suffix or '(no extension)'!r} (use .mcap or .csv)")
 
 
-def add_parser(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
+def add_parser(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
     p = sub.add_parser("map", help="inspect a map: facts (info) and a picture (preview)")
     msub = p.add_subparsers(dest="map_command", metavar="ACTION", required=True)
     info = msub.add_parser("info", help="extent, corners, resolution, gaps, nodata, elevation, CRS")

@@ -22,7 +22,7 @@ def resolve_scenario(name_or_path: str) -> Path:
     raise InputError(f"unknown scenario {name_or_path!r}; known: {', '.join(known)}")
 
 
-def add_parser(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
+def add_parser(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
     p = sub.add_parser("scenario", help="list benchmark scenarios or check one's usable footprint")
     ssub = p.add_subparsers(dest="scenario_command", metavar="ACTION", required=True)
     ls = ssub.add_parser("list", help="the committed benchmark scenarios")

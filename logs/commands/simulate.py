@@ -78,7 +78,7 @@ def spec_from_args(args: argparse.Namespace, base: ScenarioSpec | None = None) -
     return dataclasses.replace(spec, **changes)
 
 
-def add_parser(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
+def add_parser(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
     p = sub.add_parser("simulate", help="simulate a flight with ground truth, telemetry and video")
     add_scenario_arguments(p)
     p.add_argument("--out", required=True, help="output folder")

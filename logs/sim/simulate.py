@@ -205,7 +205,7 @@ def _body_rates(R0: NDArray[np.float64], R1: NDArray[np.float64], dt: float) -> 
     """Body angular rates (p, q, r) rad/s turning ``R0`` into ``R1`` over ``dt``."""
     dR = R0.T @ R1
     rvec, _ = cv2.Rodrigues(dR)
-    return rvec.ravel() / dt
+    return np.asarray(rvec, dtype=float).ravel() / dt
 
 
 def _versions() -> dict[str, str]:
