@@ -1,0 +1,190 @@
+"""``fbnav link``: feed the autopilot over MAVLink while the estimate deserves trust (logs/link.py).
+
+``fbnav link --autopilot URL --map MAP --camera CAMERA.toml --video SOURCE
+[--profile ardupilot-gps|ardupilot-extnav|px4] [--gate-m EPH] [--rate HZ] [--record RUN.mcap]
+[--time-scale X] [--config FILE]``. ``URL`` is ``udpin:HOST:PORT``, ``udpout:HOST:PORT``,
+``tcp:HOST:PORT`` or ``serial:DEVICE[:BAUD]``; ``SOURCE`` a camera device index, a video file
+(with ``--frame-times``) or a frame folder (with ``frames.csv``). Runs until Ctrl-C (or
+``--duration``), printing every announcement; see docs/autopilot.md for the autopilot side.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+import threading
+from collections.abc import Callable
+from pathlib import Path
+
+import cv2
+import numpy as np
+
+from fusion.config import override
+from fusion.errors import InputError
+from fusion.link_logic import LinkEvent
+from fusion.types import CameraFrame
+from logs import mavlink_link as ml
+from logs.commands.config_cmd import load_config_file
+from logs.link import MAX_FRAME_AGE_S, FrameFeeder, Link
+from logs.video import FrameSource, UnreadableFrame
+
+
+class TimedFrameFeeder:
+    """A video file or frame folder played as a live camera: each frame is released when the
+    autopilot clock reaches its capture time (``t_s``, already on the autopilot time base)."""
+
+    def __init__(self, source: FrameSource, boot_now: Callable[[], float | None], scale: float,
+                 rate_hz: float = 0.0) -> None:
+        self._frames = source.frames(rate_hz, include_unreadable=True)
+        self._boot_now, self._scale = boot_now, scale
+        self._pending: CameraFrame | None = None
+        self.ended = False
+        self.dropped_late = self.unreadable = 0
+
+    def next_frame(self, stop: threading.Event) -> CameraFrame | None:
+        if self._pending is None and not self.ended:
+            item = next(self._frames, None)
+            if item is None:
+                self.ended = True
+            elif isinstance(item, UnreadableFrame):
+                self.unreadable += 1
+                return None
+            else:
+                self._pending = item
+        now = self._boot_now()
+        if self._pending is None or now is None:
+            stop.wait(0.05)
+            return None
+        frame = self._pending
+        if frame.t_s < now - MAX_FRAME_AGE_S:
+            self._pending, self.dropped_late = None, self.dropped_late + 1
+            return None
+        if frame.t_s > now:
+            stop.wait(min((frame.t_s - now) / self._scale, 0.02))
+            return None
+        self._pending = None
+        return frame
+
+
+class DeviceFrameFeeder:
+    """A camera device (OpenCV index); capture time = autopilot time now − ``latency_s``."""
+
+    def __init__(self, index: int, boot_now: Callable[[], float | None], latency_s: float = 0.05) -> None:
+        self._cap = cv2.VideoCapture(index)
+        if not self._cap.isOpened():
+            raise InputError(f"--video {index}: camera device cannot be opened")
+        self._boot_now, self.latency_s = boot_now, latency_s
+        self._count = 0
+
+    def next_frame(self, stop: threading.Event) -> CameraFrame | None:
+        ok, image = self._cap.read()
+        now = self._boot_now()
+        if not ok or image is None or now is None:
+            stop.wait(0.05)
+            return None
+        self._count += 1
+        return CameraFrame(max(now - self.latency_s, 0.0), np.asarray(image, dtype=np.uint8),
+                           self._count - 1)
+
+    def close(self) -> None:
+        self._cap.release()
+
+
+
+def add_parser(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
+    p = sub.add_parser("link", help="feed the autopilot over MAVLink while the estimate is trusted")
+    p.add_argument("--autopilot", required=True, help="udpin:HOST:PORT, udpout:HOST:PORT, tcp:HOST:PORT "
+                                                      "or serial:DEVICE[:BAUD]")
+    p.add_argument("--map", required=True, help="reference map (tiles CSV, image+JSON, GeoTIFF, builtin:...)")
+    p.add_argument("--camera", required=True, help="camera TOML")
+    p.add_argument("--video", required=True, help="camera device index, video file or frame folder")
+    p.add_argument("--frame-times", help="CSV frame_index,t_s for a video file or folder")
+    p.add_argument("--video-offset", type=float, default=0.0,
+                   help="camera clock minus autopilot clock for --frame-times, s")
+    p.add_argument("--camera-latency", type=float, default=0.05,
+                   help="capture-to-read delay of a camera device, s (capture time = now - this)")
+    p.add_argument("--profile", choices=("ardupilot-gps", "ardupilot-extnav", "px4"), help="link.profile")
+    p.add_argument("--gate-m", type=float, help="link.gate_m: send only while eph <= this, m")
+    p.add_argument("--rate", type=float, help="link.rate_hz")
+    p.add_argument("--record", help="record inputs, solutions and outputs to this MCAP file")
+    p.add_argument("--time-scale", type=float, default=1.0,
+                   help="the autopilot runs X times faster than real time (SITL speed-up)")
+    p.add_argument("--sysid", type=int, help="autopilot system id (default: first vehicle heartbeat)")
+    p.add_argument("--compid", type=int, help="autopilot component id")
+    p.add_argument("--signing-key-file", help="file with a 32-byte MAVLink2 signing key (64 hex digits)")
+    p.add_argument("--duration", type=float, help="stop after this many seconds (autopilot time scale)")
+    p.add_argument("--config", help="run configuration TOML")
+    p.set_defaults(func=run)
+
+
+def _signing_key(path: str | None) -> bytes | None:
+    if path is None:
+        return None
+    try:
+        text = Path(path).read_text(encoding="ascii").strip()
+        key = bytes.fromhex(text)
+    except (OSError, ValueError, UnicodeError):
+        raise InputError(f"{path}: signing key must be 64 hex digits") from None
+    if len(key) != 32:
+        raise InputError(f"{path}: signing key must be 32 bytes (64 hex digits), got {len(key)}")
+    return key
+
+
+def _frames(args: argparse.Namespace, boot_now: Callable[[], float | None], scale: float,
+            expected: tuple[int, int], rate_hz: float) -> FrameFeeder:
+    from logs.video import open_frame_source
+
+    if args.video.isdigit():
+        return DeviceFrameFeeder(int(args.video), boot_now, args.camera_latency)
+    source = open_frame_source(args.video, args.frame_times, args.video_offset, expected)
+    return TimedFrameFeeder(source, boot_now, scale, rate_hz)
+
+
+def _print_event(event: LinkEvent) -> None:
+    print(f"[{event.t_s:9.2f} s] {event.text}", flush=True)
+
+
+def run(args: argparse.Namespace) -> int:
+    from logs.replay import make_localizer
+    from vision.camera import load_camera
+    from vision.maps import load_map
+
+    config = load_config_file(args.config)
+    for flag, key in (("profile", "link.profile"), ("gate_m", "link.gate_m"), ("rate", "link.rate_hz")):
+        value = getattr(args, flag)
+        if value is not None:
+            config = override(config, key, value)
+    geo_map = load_map(args.map)
+    camera = load_camera(args.camera)
+    localizer = make_localizer(config, geo_map, camera)
+    clock = ml.ScaledClock(args.time_scale)
+    connection = ml.MavlinkConnection(args.autopilot, signing_key=_signing_key(args.signing_key_file))
+    recorder = None
+    if args.record:
+        from logs.mcap_io import fbnav_recorder
+
+        recorder = fbnav_recorder(args.record)
+    link = Link(config, connection, geo_map.ltp, geo_map.ground_elevation_amsl_m, localizer=localizer,
+                clock=clock, sysid=args.sysid, compid=args.compid, recorder=recorder,
+                on_event=_print_event)
+    link.frames = _frames(args, link.boot_now, clock.scale,
+                          (camera.width, camera.height), config.replay.frame_rate_hz)
+    print(f"fbnav link: {config.link.profile} on {args.autopilot}, gate {config.link.gate_m:g} m, "
+          f"{link.rate_hz:g} Hz; Ctrl-C stops", flush=True)
+    stop = threading.Event()
+    try:
+        link.run(args.duration, stop)
+    except KeyboardInterrupt:
+        stop.set()
+        link.close()
+    finally:
+        connection.close()
+        close = getattr(link.frames, "close", None)
+        if close is not None:
+            close()
+    counts, stats = link.report()
+    print(f"fbnav link: {stats.received} messages ({stats.malformed} malformed, {stats.other_sources} "
+          f"from other sources, {stats.commands_ignored} commands ignored), {counts.frames} frames, "
+          f"{counts.fixes} fixes, {counts.outputs} position outputs, {counts.statustexts} announcements",
+          file=sys.stderr)
+    return 0

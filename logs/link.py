@@ -1,0 +1,608 @@
+"""The autopilot link runner: telemetry + camera -> Navigator -> covariance-gated MAVLink output.
+
+:class:`Link` drives a :class:`fusion.navigator.Navigator` (with its GPS-free shadow) sample by
+sample on the autopilot's boot time (:mod:`logs.mavlink_link`), localises camera frames in a worker
+thread, decides with :mod:`fusion.link_logic` and sends, per ``config.link.profile``:
+
+- ``ardupilot-gps``: GPS_INPUT (second GPS) at ``max(rate_hz, 5)`` Hz while the gate is active;
+  ``fix_type 0`` once when it closes, then nothing.
+- ``ardupilot-extnav``: ODOMETRY (frame ``LOCAL_FRD`` as ArduPilot requires, positions in the NED
+  frame of the autopilot's GPS_GLOBAL_ORIGIN) at ``rate_hz`` whenever the estimate is usable, and
+  ``MAV_CMD_SET_EKF_SOURCE_SET`` 2 when the gate opens, 1 when it closes (retried every second,
+  three times, until COMMAND_ACK). That command is the only one fbnav ever sends.
+- ``px4``: ODOMETRY (``LOCAL_NED`` of GPS_GLOBAL_ORIGIN) at ``max(rate_hz, 10)`` Hz while the gate
+  is active, ``quality`` from eph, ``reset_counter`` bumped on every jump; one message with
+  ``quality -1`` when it closes.
+
+Every profile: outputs are propagated from the navigator's newest sample to the send time with the
+covariance inflated (:func:`fusion.link_logic.propagate`); frames are fused at their capture time;
+incoming commands are ignored; nothing else that changes the flight is sent (besides the profile's
+messages, fbnav sends only its own 1 Hz HEARTBEAT and STATUSTEXT announcements). Nothing is sent
+from a navigator whose newest sample is more than :data:`MAX_PROPAGATION_S` old (autopilot silent).
+
+Threads: the main loop owns the navigator; the frame worker takes a frame from the camera, reads
+the search prior under the navigator lock, localises outside it and hands the result back; the
+main loop fuses it (:class:`_Precomputed` answers the navigator's localiser call).
+"""
+
+from __future__ import annotations
+
+import math
+import queue
+import threading
+from collections.abc import Callable
+from dataclasses import dataclass, field, replace
+from typing import Any, Protocol
+
+import numpy as np
+
+from fusion.config import FbnavConfig
+from fusion.errors import FbnavError, InputError
+from fusion.geodesy import LocalTangentPlane
+from fusion.link_logic import (
+    GateState,
+    GpsTimeReference,
+    LinkDecision,
+    LinkEvent,
+    LinkSupervisor,
+    SendableEstimate,
+    Severity,
+    SpoofDetector,
+    SpoofSettings,
+    assess_gps,
+    consistent_hdop,
+    gps_innovation,
+    gps_week_time,
+    ground_velocity_variance,
+    odometry_quality,
+    propagate,
+    status_text,
+)
+from fusion.localizer import Localizer, LocalizerPrior
+from fusion.models import gps_horizontal_sigma_m
+from fusion.navigator import Navigator
+from fusion.rotations import wrap_pi
+from fusion.types import (
+    AirDataSample,
+    AttitudeSample,
+    CameraFrame,
+    GpsSample,
+    NavSolution,
+    NoFix,
+    NoFixReason,
+    VisionFix,
+)
+from logs import mavlink_link as ml
+from logs.tlog_reader import GlobalPositionSample
+
+MAX_PROPAGATION_S = 1.0
+"""Longest extrapolation beyond the navigator's newest sample that may still be sent (s)."""
+SILENT_AFTER_S = 1.5
+"""The autopilot is silent after this long without any of its messages (s, its time base)."""
+CAMERA_SILENT_S = 2.0
+MAX_FRAME_AGE_S = 1.0
+"""A frame source's frame older than this at release is dropped (the link started late)."""
+LINK_HISTORY_S = 5.0
+"""Navigator state history: frames may be fused up to this long after capture."""
+FRESH_S = 2.0
+GPS_FLOOR_S = 30.0
+"""For this long after its last trusted GPS fix the main estimate is not reported better than
+that fix's accuracy (:func:`fusion.link_logic.propagate`, ``floor_sigma_m``)."""
+DECISION_PERIOD_S = 0.05
+"""Decisions run at least this often (and at twice the send rate, and on every GPS fix change)."""
+SOURCE_SET_RETRY_S = 1.0
+SOURCE_SET_TRIES = 3
+_VISION_SOURCES = ("vision", "vision_reset")
+_FIX_SOURCES = (*_VISION_SOURCES, "gps", "gps_reset")
+
+
+# --------------------------------------------------------------------------------------------------
+# Camera frames
+# --------------------------------------------------------------------------------------------------
+
+
+class FrameFeeder(Protocol):
+    """Live frames: ``next_frame`` returns one when one is due, else ``None`` after a short wait."""
+
+    def next_frame(self, stop: threading.Event) -> CameraFrame | None: ...
+
+
+class _Precomputed:
+    """The navigator's localiser: hands back the result the worker computed for that frame."""
+
+    def __init__(self, name: str) -> None:
+        self.name = name
+        self._frame: CameraFrame | None = None
+        self._result: VisionFix | NoFix | None = None
+
+    def set(self, frame: CameraFrame, result: VisionFix | NoFix) -> None:
+        self._frame, self._result = frame, result
+
+    def locate(self, frame: CameraFrame, prior: LocalizerPrior) -> VisionFix | NoFix:
+        if frame is self._frame and self._result is not None:
+            result, self._frame, self._result = self._result, None, None
+            return result
+        return NoFix(frame.t_s, NoFixReason.UNREADABLE_FRAME, "frame was not localised")
+
+
+# --------------------------------------------------------------------------------------------------
+# The link
+# --------------------------------------------------------------------------------------------------
+
+
+@dataclass(slots=True)
+class LinkCounts:
+    """What the link did (mutable counters; :meth:`Link.report` returns a copy)."""
+
+    samples: int = 0
+    rejected_samples: int = 0
+    frames: int = 0
+    fixes: int = 0
+    frames_late: int = 0
+    localizer_errors: int = 0
+    frames_without_attitude: int = 0
+    outputs: int = 0
+    statustexts: int = 0
+    events: list[LinkEvent] = field(default_factory=list)
+
+
+class Link:
+    """The runner (module docstring). ``ltp``/``ground_elevation_amsl_m`` are the map's frame."""
+
+    def __init__(self, config: FbnavConfig, connection: ml.MavlinkConnection, ltp: LocalTangentPlane,
+                 ground_elevation_amsl_m: float, *, localizer: Localizer | None = None,
+                 frames: FrameFeeder | None = None, clock: ml.Clock | None = None,
+                 sysid: int | None = None, compid: int | None = None, recorder: Any = None,
+                 spoof: SpoofSettings | None = None,
+                 on_event: Callable[[LinkEvent], None] | None = None) -> None:
+        self.cfg, self.profile = config, config.link.profile
+        self.conn, self.ltp, self.ground_m = connection, ltp, float(ground_elevation_amsl_m)
+        self.decoder = ml.TelemetryDecoder(sysid, compid)
+        self.clock = clock or ml.ScaledClock(1.0)
+        self.boot = ml.BootClock()
+        self.localizer, self.frames, self.recorder, self.on_event = localizer, frames, recorder, on_event
+        self._spoof_settings = spoof
+        self.counts = LinkCounts()
+        self._lock = threading.Lock()
+        self._results: queue.Queue[tuple[CameraFrame, VisionFix | NoFix]] = queue.Queue()
+        self._stop = threading.Event()
+        self._worker: threading.Thread | None = None
+        self._last_frame_boot_s = -math.inf
+        rate = config.link.rate_hz
+        self.rate_hz = {"ardupilot-gps": max(rate, 5.0), "px4": max(rate, 10.0)}.get(self.profile, rate)
+        self._decision_period_s = min(DECISION_PERIOD_S, 0.5 / self.rate_hz)
+        self._restart()
+
+    # -- state -----------------------------------------------------------------------------------
+    def _restart(self) -> None:
+        """Fresh navigator and decisions (start, or the autopilot rebooted)."""
+        self._pre = _Precomputed(self.localizer.name if self.localizer else "none")
+        with self._lock:
+            self.nav = Navigator(self.cfg, self.ltp, self._pre if self.localizer else None, self.ground_m,
+                                 shadow=True, history_s=LINK_HISTORY_S)
+        self.supervisor = LinkSupervisor(self.cfg)
+        self.spoof = SpoofDetector(self._spoof_settings)
+        self.decision: LinkDecision | None = None
+        self.latest_gps: GpsSample | None = None
+        self.gps_arrival_s = -math.inf
+        self.latest_gpi: GlobalPositionSample | None = None
+        self.latest_air: AirDataSample | None = None
+        self.latest_att: AttitudeSample | None = None
+        self.origin: ml.GlobalOrigin | None = None
+        self.time_ref: GpsTimeReference | None = None
+        self.t_fix_main = self.t_fix_shadow = -math.inf
+        self._gap_end_s = self._last_input_s = -math.inf
+        self._gps_floor = (0.0, -math.inf)
+        self._last_msg_local = -math.inf
+        self._silent = self._camera_silent = False
+        self._sending = False
+        self._next_send_s = -math.inf
+        self._next_heartbeat_local = self._next_record_s = self._next_decision_s = -math.inf
+        self._gps_changed = False
+        self._source: str | None = None
+        self.reset_counter = 0
+        self._source_set, self._set_wanted, self._set_tries, self._set_next_s = 1, 1, 0, math.inf
+        self._no_origin_said = self._waiting_said = False
+
+    def boot_now(self) -> float | None:
+        """The autopilot's boot time now (s), ``None`` before its first boot-timed message."""
+        return self.boot.now(self.clock.now())
+
+    def report(self) -> tuple[LinkCounts, ml.LinkStats]:
+        c = self.counts
+        copy = replace(c, events=list(c.events))
+        return copy, self.decoder.stats(self.conn)
+
+    # -- running ---------------------------------------------------------------------------------
+    def run(self, duration_s: float | None = None, stop: threading.Event | None = None) -> None:
+        """Poll until ``stop`` is set or ``duration_s`` (local clock seconds) passed; cleans up."""
+        stop = stop or threading.Event()
+        end = math.inf if duration_s is None else self.clock.now() + duration_s
+        self.start_worker()
+        try:
+            while not stop.is_set() and self.clock.now() < end:
+                self.poll()
+                self.conn.wait(0.01 / self.clock.scale)
+        finally:
+            self.close()
+
+    def start_worker(self) -> None:
+        if self.frames is not None and self.localizer is not None and self._worker is None:
+            self._worker = threading.Thread(target=self._work, name="fbnav-frames", daemon=True)
+            self._worker.start()
+
+    def close(self) -> None:
+        """Stop the worker, close an open output (no-fix / quality -1) and the recorder."""
+        self._stop.set()
+        if self._worker is not None:
+            self._worker.join(timeout=5.0)
+            self._worker = None
+        t = self.boot.now(self.clock.now())
+        if self._sending and t is not None:
+            self._send_stop(t)
+        if self.recorder is not None:
+            self.recorder.finish()
+
+    def poll(self) -> None:
+        """One iteration: receive, fuse finished frames, decide, send."""
+        local = self.clock.now()
+        for msg in self.conn.receive():
+            self._handle(msg, local)
+        self._drain_frames()
+        t = self.boot.now(local)
+        streaming = self._sending or self.profile == "ardupilot-extnav"
+        if t is not None and (t >= self._next_decision_s or self._gps_changed
+                              or (streaming and t >= self._next_send_s)):
+            self._next_decision_s = t + self._decision_period_s
+            self._gps_changed = False
+            self._decide_and_send(t, local)
+        if local >= self._next_heartbeat_local:
+            self._next_heartbeat_local = local + 1.0
+            self.conn.send(ml.heartbeat_message(self.conn.out))
+
+    # -- inputs ----------------------------------------------------------------------------------
+    def _handle(self, msg: Any, local: float) -> None:
+        items = self.decoder.decode(msg)
+        if self.decoder.locked and (msg.get_srcSystem(), msg.get_srcComponent()) == (
+                self.decoder.sysid, self.decoder.compid):
+            self._last_msg_local = local
+            if self.conn.source_system != self.decoder.sysid:
+                self.conn.source_system = self.decoder.sysid or 1
+        for item in items:
+            if isinstance(item, ml.Reboot):
+                self._announce(LinkEvent(item.t_s, "reboot", status_text("autopilot rebooted, restarting"),
+                                         Severity.WARNING))
+                if self._sending:
+                    self._send_stop(item.t_s)
+                self.boot.reset()
+                self._restart()
+                self._last_msg_local = local
+            elif isinstance(item, AttitudeSample | AirDataSample):
+                self._input_gap(item.t_s)
+                if isinstance(item, AttitudeSample):
+                    self.boot.observe(item.t_s, local)
+                    self.latest_att = item
+                else:
+                    self.latest_air = item
+                self._push(item)
+            elif isinstance(item, GpsSample):
+                self._gps(item, local)
+            elif isinstance(item, GlobalPositionSample):
+                self.boot.observe(item.t_s, local)
+                self.latest_gpi = item
+            elif isinstance(item, ml.SystemTime):
+                self.boot.observe(item.t_s, local)
+                if item.unix_s is not None and self._gps_trusted(item.t_s):
+                    self.time_ref = GpsTimeReference(item.unix_s, item.t_s)
+            elif isinstance(item, ml.GlobalOrigin):
+                if self.origin is not None and self.origin != item:
+                    self.reset_counter += 1
+                self.origin = item
+            elif (isinstance(item, ml.CommandAck) and item.result == ml.mavlink.MAV_RESULT_ACCEPTED
+                  and item.command == ml.mavlink.MAV_CMD_SET_EKF_SOURCE_SET):
+                self._source_set, self._set_next_s = self._set_wanted, math.inf
+            if self.recorder is not None:
+                self._record_input(item)
+
+    def _input_gap(self, t_s: float) -> None:
+        """After a gap in the navigator's inputs it dead-reckoned on held inputs: trust nothing
+        (no output, no spoofing test) until a fix taken after the gap is fused."""
+        last, self._last_input_s = self._last_input_s, max(self._last_input_s, t_s)
+        if self.nav.initialised and t_s - last > MAX_PROPAGATION_S:
+            self._gap_end_s = t_s
+            self._announce(LinkEvent(t_s, "telemetry_gap", status_text(
+                f"telemetry gap {t_s - last:.1f} s, need a fix"), Severity.WARNING))
+
+    def _gps_trusted(self, t_s: float) -> bool:
+        health = assess_gps(self.latest_gps, self.gps_arrival_s, t_s, self.cfg.gps)
+        return health.healthy and not self.spoof.flagged
+
+    def _gps(self, sample: GpsSample, local: float) -> None:
+        arrival = self.boot.now(local)
+        self.gps_arrival_s = arrival if arrival is not None else sample.t_s
+        self._gps_changed = self._gps_changed or (self.latest_gps is None
+                                                  or sample.has_3d_fix != self.latest_gps.has_3d_fix)
+        self.latest_gps = sample
+        shadow = self.nav.shadow_solution
+        g = self.cfg.gps
+        if (shadow is not None and sample.has_3d_fix and sample.fix_type >= g.min_fix_type
+                and gps_horizontal_sigma_m(sample, g) <= g.max_h_acc_m
+                and self.t_fix_shadow >= self._gap_end_s):
+            try:
+                _, event = self.spoof.update(gps_innovation(sample, shadow, self.ltp, g))
+            except InputError:
+                event = None
+            if event is not None:
+                self._announce(event)
+        if not self.spoof.flagged and self._push(sample) and self._gps_trusted(sample.t_s):
+            self._gps_floor = (gps_horizontal_sigma_m(sample, g), sample.t_s)
+
+    def _push(self, sample: AttitudeSample | AirDataSample | GpsSample | CameraFrame) -> bool:
+        with self._lock:
+            try:
+                self.nav.push(sample)
+            except FbnavError:
+                self.counts.rejected_samples += 1
+                return False
+            diagnostics = self.nav.diagnostics()
+        self.counts.samples += 1
+        for d in diagnostics:
+            if d.fused and d.source in _FIX_SOURCES:
+                self.t_fix_main = max(self.t_fix_main, d.t_s)
+                if d.source.endswith("_reset") and self._sending:
+                    self.reset_counter += 1
+        return True
+
+    # -- frames (worker thread and its hand-back) --------------------------------------------------
+    def _work(self) -> None:
+        assert self.frames is not None and self.localizer is not None
+        while not self._stop.is_set():
+            frame = self.frames.next_frame(self._stop)
+            if frame is None:
+                continue
+            self._last_frame_boot_s = frame.t_s
+            self.counts.frames += 1
+            att = self.latest_att
+            if att is None or frame.t_s - att.t_s > MAX_PROPAGATION_S:
+                self.counts.frames_without_attitude += 1  # the autopilot is silent: no pose prior
+                continue
+            with self._lock:
+                try:
+                    prior = self.nav.search_prior(frame.t_s) if self.nav.initialised else None
+                except FbnavError:
+                    prior = None
+            if prior is None:
+                continue
+            try:
+                result = self.localizer.locate(frame, prior)
+            except Exception:  # noqa: BLE001 - a crashing localiser must not stop the link
+                self.counts.localizer_errors += 1
+                continue
+            self._results.put((frame, result))
+
+    def _drain_frames(self) -> None:
+        while True:
+            try:
+                frame, result = self._results.get_nowait()
+            except queue.Empty:
+                return
+            self._pre.set(frame, result)
+            if not self._push(frame):
+                self.counts.frames_late += 1
+                continue
+            shadow = self.nav.shadow_solution
+            lu = shadow.last_update if shadow is not None else None
+            if isinstance(result, VisionFix):
+                self.counts.fixes += 1
+                if lu is not None and lu.fused and lu.source in _VISION_SOURCES:
+                    self.t_fix_shadow = max(self.t_fix_shadow, lu.t_s)
+
+    # -- decisions and outputs -------------------------------------------------------------------
+    def _estimate(self, sol: NavSolution | None, t_s: float, shadow: bool) -> SendableEstimate | None:
+        if sol is None:
+            return None
+        fs = self.nav.filter_state
+        if shadow or fs is None:
+            wind_var = self.cfg.filter.initial_wind_sigma_mps ** 2  # shadow P is not exposed
+        else:
+            wind_var = float(np.linalg.eigvalsh(fs.covariance[2:4, 2:4]).max())
+        airspeed = math.hypot(sol.vel_n_mps - sol.wind_n_mps, sol.vel_e_mps - sol.wind_e_mps)
+        vvar = ground_velocity_variance(wind_var, airspeed, self.cfg.sensors)
+        sigma, t_gps = self._gps_floor
+        floor = sigma if not shadow and t_s - t_gps <= GPS_FLOOR_S else 0.0
+        return propagate(sol, t_s, vvar, self.t_fix_shadow if shadow else self.t_fix_main, floor)
+
+    def _decide_and_send(self, t: float, local: float) -> None:
+        silent = local - self._last_msg_local > SILENT_AFTER_S
+        if silent != self._silent:
+            self._silent = silent
+            kind, text = ("autopilot_silent", "autopilot silent") if silent else ("autopilot_back",
+                                                                               "autopilot back")
+            self._announce(LinkEvent(t, kind, status_text(text), Severity.WARNING))
+        self._camera_check(t)
+        sol = self.nav.solution
+        if sol is None:
+            if not self._waiting_said:
+                self._waiting_said = True
+                self._announce(LinkEvent(t, "waiting", status_text("waiting for a GPS fix to start"),
+                                         Severity.INFO))
+            return
+        fresh = not silent and t - sol.t_s <= MAX_PROPAGATION_S
+        needs_origin = self.profile != "ardupilot-gps"
+        if needs_origin and self.origin is None and not self._no_origin_said:
+            self._no_origin_said = True
+            self._announce(LinkEvent(t, "no_origin", status_text("waiting for GPS_GLOBAL_ORIGIN"),
+                                     Severity.WARNING))
+        usable = not (needs_origin and self.origin is None)
+        main = self._estimate(sol, t, False) if usable else None
+        shadow = self._estimate(self.nav.shadow_solution, t, True) if usable and self.spoof.flagged else None
+        health = assess_gps(self.latest_gps, self.gps_arrival_s, t, self.cfg.gps)
+        if fresh and (self.t_fix_shadow if self.spoof.flagged else self.t_fix_main) < self._gap_end_s:
+            fresh, why = False, "telemetry gap, no fix since"
+        else:
+            why = "no telemetry"
+        d = self.decision = self.supervisor.decide(t, health, self.spoof.flagged, fresh, main, shadow, why)
+        if self.recorder is not None and t >= self._next_record_s:
+            from logs import mcap_io as ch
+
+            self._next_record_s = t + 0.1
+            self.recorder.write_json(ch.NAV_SOLUTION, ch.solution_record(sol), sol.t_s)
+        for event in d.events:
+            self._announce(event)
+        estimate = shadow if d.source == "shadow" else main
+        if d.sending and self._source is not None and d.source != self._source:
+            self.reset_counter += 1
+        if self.profile == "ardupilot-extnav":
+            self._extnav(t, d, estimate, fresh)
+            return
+        if d.sending and estimate is not None:
+            if not self._sending:
+                self._sending, self._next_send_s = True, t
+                self.reset_counter += 1
+            if t >= self._next_send_s:
+                self._send_position(t, estimate, d.source)
+        elif self._sending:
+            self._send_stop(t)
+        self._source = d.source if d.sending else None
+
+    def _extnav(self, t: float, d: LinkDecision, estimate: SendableEstimate | None, fresh: bool) -> None:
+        wanted = 2 if d.state is GateState.ACTIVE else 1
+        if wanted != self._set_wanted:
+            self._set_wanted, self._set_tries, self._set_next_s = wanted, 0, t
+        if wanted != self._source_set and t >= self._set_next_s and self._set_tries < SOURCE_SET_TRIES:
+            self._set_tries += 1
+            self._set_next_s = t + SOURCE_SET_RETRY_S
+            self.conn.send(ml.set_source_set_message(self.conn.out, self.decoder.sysid or 1,
+                                                     self.decoder.compid or 1, wanted))
+            self._record_output(t, "source_set", {"source_set": wanted})
+        if (fresh and estimate is not None and estimate.propagated_s <= MAX_PROPAGATION_S
+                and estimate.eph_m <= self.cfg.filter.lost_eph_m and t >= self._next_send_s):
+            self._send_position(t, estimate, d.source)
+        self._sending = False  # ODOMETRY streams; there is no "stop" message in this profile
+
+    def _schedule(self, t: float) -> None:
+        """Next send time on a fixed grid: a late send is caught up, a stall over 1 s is not."""
+        period = 1.0 / self.rate_hz
+        self._next_send_s = self._next_send_s + period if t - self._next_send_s < 1.0 else t + period
+
+    def _altitude(self, t: float) -> tuple[float | None, float | None]:
+        """(AMSL altitude, down velocity) from the autopilot's own estimate, if fresh."""
+        gpi, air = self.latest_gpi, self.latest_air
+        if gpi is not None and t - gpi.t_s <= FRESH_S:
+            return gpi.alt_amsl_m, gpi.vel_d_mps
+        if air is not None and t - air.t_s <= FRESH_S:
+            return air.alt_amsl_m, None
+        return None, None
+
+    def _gps_time(self, t: float) -> tuple[int, int, int]:
+        """(time_usec, week, week_ms): GPS time from the last valid GPS time + boot clock."""
+        if self.time_ref is None:
+            return round(t * 1e6), 0, 0
+        unix = self.time_ref.unix_at(t)
+        week, ms = gps_week_time(unix)
+        return round(unix * 1e6), week, ms
+
+    def _send_position(self, t: float, est: SendableEstimate, source: str) -> None:
+        self._schedule(t)
+        alt, vd = self._altitude(t)
+        down = -((alt if alt is not None else self.ground_m) - self.ltp.h0_m)
+        lat, lon, _ = (float(v) for v in self.ltp.geodetic_from_ned(est.north_m, est.east_m, down))
+        eph = est.eph_m
+        record: dict[str, Any] = {"source": source, "eph_m": eph, "lat_deg": lat, "lon_deg": lon,
+                                  "north_m": est.north_m, "east_m": est.east_m,
+                                  "propagated_s": est.propagated_s}
+        if self.profile == "ardupilot-gps":
+            usec, week, week_ms = self._gps_time(t)
+            self.conn.send(ml.gps_input_message(
+                self.conn.out, time_usec=usec, time_week=week, time_week_ms=week_ms, fix_type=3,
+                lat_deg=lat, lon_deg=lon, alt_amsl_m=alt, hdop=consistent_hdop(eph, self.cfg.gps.uere_m),
+                vel_ned_mps=(est.vel_n_mps, est.vel_e_mps, vd), speed_accuracy_mps=est.speed_accuracy_mps,
+                horiz_accuracy_m=eph))
+        else:
+            odo = self._odometry(t, est, lat, lon, alt if alt is not None else self.ground_m, vd, source)
+            if odo is None:
+                return
+            self.conn.send(odo)
+        self.counts.outputs += 1
+        self._record_output(t, "position", record)
+
+    def _odometry(self, t: float, est: SendableEstimate, lat: float, lon: float, alt: float,
+                  vd: float | None, source: str) -> Any:
+        o, att = self.origin, self.latest_att
+        if o is None or att is None:
+            return None
+        ned = LocalTangentPlane(o.lat_deg, o.lon_deg, o.alt_amsl_m).ned_from_geodetic(lat, lon, alt)
+        sol = self.nav.shadow_solution if source == "shadow" else self.nav.solution
+        s, fs = self.cfg.sensors, self.nav.filter_state
+        bias_var = float(fs.covariance[4, 4]) if fs is not None and source == "main" else \
+            math.radians(self.cfg.filter.initial_heading_bias_sigma_deg) ** 2
+        return ml.odometry_pose_message(
+            self.conn.out, t_s=t, frame_id=(ml.mavlink.MAV_FRAME_LOCAL_NED if self.profile == "px4"
+                                            else ml.mavlink.MAV_FRAME_LOCAL_FRD),
+            position_ned_m=(float(ned[0]), float(ned[1]), float(ned[2])), attitude=att,
+            yaw_rad=wrap_pi(att.yaw_rad - (sol.heading_bias_rad if sol is not None else 0.0)),
+            vel_ned_mps=(est.vel_n_mps, est.vel_e_mps, vd or 0.0), cov_ne=est.covariance_ne,
+            height_var=s.height_sigma_m**2, attitude_var=math.radians(s.attitude_sigma_deg) ** 2,
+            yaw_var=bias_var + math.radians(s.yaw_sigma_deg) ** 2, velocity_var=est.velocity_var_m2ps2,
+            reset_counter=self.reset_counter, quality=odometry_quality(est.eph_m, self.cfg.link.gate_m))
+
+    def _send_stop(self, t: float) -> None:
+        """What the profile sends once when it stops feeding the autopilot."""
+        self._sending = False
+        if self.profile == "ardupilot-gps":
+            usec, week, week_ms = self._gps_time(t)
+            self.conn.send(ml.gps_input_no_fix(self.conn.out, time_usec=usec, time_week=week,
+                                               time_week_ms=week_ms))
+        elif self.profile == "px4" and self.origin is not None:
+            self.conn.send(ml.odometry_failed_message(self.conn.out, t, ml.mavlink.MAV_FRAME_LOCAL_NED,
+                                                      self.reset_counter))
+        self._record_output(t, "stop", {})
+
+    def _camera_check(self, t: float) -> None:
+        if self.frames is None or not math.isfinite(self._last_frame_boot_s):
+            return
+        silent = t - self._last_frame_boot_s > CAMERA_SILENT_S
+        if silent != self._camera_silent:
+            self._camera_silent = silent
+            text = "camera silent" if silent else "camera back"
+            self._announce(LinkEvent(t, "camera_silent" if silent else "camera_back", status_text(text),
+                                     Severity.WARNING if silent else Severity.INFO))
+
+    def _announce(self, event: LinkEvent) -> None:
+        self.counts.events.append(event)
+        self.conn.send(ml.statustext_message(self.conn.out, int(event.severity), event.text))
+        self.counts.statustexts += 1
+        if self.recorder is not None:
+            self.recorder.write_json("/link/event", {"t_s": event.t_s, "kind": event.kind,
+                                                     "text": event.text, "severity": int(event.severity)},
+                                     max(event.t_s, 0.0), schema_name="fbnav.LinkEvent",
+                                     schema=_EVENT_SCHEMA)
+        if self.on_event is not None:
+            self.on_event(event)
+
+    # -- recording -------------------------------------------------------------------------------
+    def _record_input(self, item: Any) -> None:
+        from logs import mcap_io as ch
+
+        topic = {AttitudeSample: ch.ATTITUDE, AirDataSample: ch.AIR_DATA, GpsSample: ch.GPS}.get(type(item))
+        if topic is not None and item.t_s >= 0.0:
+            extra = {"used": not self.spoof.flagged, "ignored": ""} if topic == ch.GPS else {}
+            self.recorder.write_json(topic, ch.sample_record(item, **extra), item.t_s)
+
+    def _record_output(self, t: float, kind: str, record: dict[str, Any]) -> None:
+        if self.recorder is not None:
+            self.recorder.write_json("/link/output", {"t_s": t, "kind": kind, "profile": self.profile,
+                                                      **record}, max(t, 0.0),
+                                     schema_name="fbnav.LinkOutput", schema=_OUTPUT_SCHEMA)
+
+
+def _json_schema(title: str, **types: str) -> dict[str, Any]:
+    return {"title": title, "type": "object", "properties": {k: {"type": v} for k, v in types.items()}}
+
+
+_EVENT_SCHEMA = _json_schema("fbnav.LinkEvent", t_s="number", kind="string", text="string",
+                             severity="integer")
+_OUTPUT_SCHEMA = _json_schema("fbnav.LinkOutput", t_s="number", kind="string", profile="string",
+                              source="string", eph_m="number", lat_deg="number", lon_deg="number",
+                              north_m="number", east_m="number", propagated_s="number",
+                              source_set="integer")
