@@ -1,0 +1,277 @@
+"""The robust localiser on the procedural map seen by the simulated camera (appearance 'perturbed').
+
+The camera image comes from ``vision.simcam`` (an independent ray caster over a re-textured,
+re-sampled, occluded, parallax-warped copy of the map, with per-frame noise, vignetting and JPEG),
+so the picture differs from the map the localiser matches against. Frames are drawn with seeded
+poses whose TRUE footprint is at least 80 % on valid imagery (the issue's fix-rate denominator);
+priors carry seeded errors of the stated sigmas. "Within 3 sigma" means the 3-dof NEES of
+(north, east, yaw) is below chi2_3(0.9973) = 14.16.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+from dataclasses import dataclass
+
+import cv2
+import numpy as np
+import pytest
+
+from fusion.localizer import Localizer, LocalizerPrior
+from fusion.rotations import nav_R_body_from_euler, wrap_pi
+from fusion.types import CameraFrame, NoFix, NoFixReason, VisionFix
+from vision.camera import CameraModel
+from vision.footprint import footprint_valid_fraction
+from vision.localize.features import frame_sharpness
+from vision.localize.robust import RobustLocalizer, result_as_dict
+from vision.maps.procedural import procedural_map
+from vision.simcam import CameraSource, SimulatedCamera
+
+CHI2_3_3SIGMA = 14.16
+ATT_SIGMA = math.radians(0.5)
+YAW_SIGMA = math.radians(2.0)
+H_SIGMA = 1.0
+
+
+@dataclass(frozen=True)
+class Shot:
+    image: np.ndarray
+    north_m: float
+    east_m: float
+    yaw_rad: float
+    roll_rad: float
+    pitch_rad: float
+    height_m: float
+
+
+@pytest.fixture(scope="module")
+def world() -> dict[str, object]:
+    geo_map = procedural_map(seed=2, size_m=(600.0, 600.0), gsd_m=0.5, with_gap=True)
+    source = CameraSource.build(geo_map, "perturbed", seed=4)
+    camera = CameraModel.default()
+    sim = SimulatedCamera(camera, source, supersample=1)
+    rng = np.random.default_rng(20)
+    shots: list[Shot] = []
+    while len(shots) < 10:
+        n, e = rng.uniform(-260.0, 260.0, 2)
+        yaw, roll, pitch = rng.uniform(-math.pi, math.pi), rng.normal(0, 0.15), rng.normal(0, 0.05)
+        h = rng.uniform(80.0, 140.0)
+        R = nav_R_body_from_euler(roll, pitch, yaw)
+        if footprint_valid_fraction(geo_map, camera, R, (n, e), h) < 0.8:
+            continue
+        image, _ = sim.render(R, (n, e), h, rng)
+        shots.append(Shot(image, n, e, yaw, roll, pitch, h))
+    loc = RobustLocalizer(geo_map, camera)
+    return {"map": geo_map, "camera": camera, "sim": sim, "shots": shots, "loc": loc}
+
+
+def _prior(shot: Shot, rng: np.random.Generator, offset_ne: tuple[float, float] | None = None,
+           sigma_m: float = 8.0, relocalise: bool = False) -> LocalizerPrior:
+    d = rng.normal(0.0, sigma_m, 2) if offset_ne is None else np.asarray(offset_ne)
+    return LocalizerPrior(
+        0.0, shot.north_m + d[0], shot.east_m + d[1], np.eye(2) * sigma_m**2,
+        shot.roll_rad + rng.normal(0.0, ATT_SIGMA), shot.pitch_rad + rng.normal(0.0, ATT_SIGMA),
+        shot.yaw_rad + rng.normal(0.0, YAW_SIGMA), shot.height_m + rng.normal(0.0, H_SIGMA),
+        ATT_SIGMA, ATT_SIGMA, YAW_SIGMA, H_SIGMA, relocalise=relocalise)
+
+
+def _error(fix: VisionFix, shot: Shot) -> np.ndarray:
+    assert fix.yaw_rad is not None
+    return np.array([fix.north_m - shot.north_m, fix.east_m - shot.east_m,
+                     wrap_pi(fix.yaw_rad - shot.yaw_rad)])
+
+
+def _nees(fix: VisionFix, shot: Shot) -> float:
+    d = _error(fix, shot)
+    return float(d @ np.linalg.solve(fix.covariance, d))
+
+
+def test_is_a_localizer(world: dict) -> None:
+    assert isinstance(world["loc"], Localizer)
+    assert world["loc"].name == "robust"
+
+
+def test_fixes_are_accurate_and_within_three_sigma(world: dict) -> None:
+    loc: RobustLocalizer = world["loc"]
+    rng = np.random.default_rng(30)
+    fixes = [(loc.locate(CameraFrame(0.0, s.image), _prior(s, rng)), s) for s in world["shots"]]
+    good = [(f, s) for f, s in fixes if isinstance(f, VisionFix)]
+    assert len(good) >= 9, [f for f, _ in fixes if isinstance(f, NoFix)]
+    horiz = [math.hypot(*_error(f, s)[:2]) for f, s in good]
+    assert np.mean(horiz) < 1.5 and max(horiz) < 4.0, horiz
+    inside = [_nees(f, s) < CHI2_3_3SIGMA for f, s in good]
+    assert np.mean(inside) >= 0.8, [_nees(f, s) for f, s in good]
+    for f, _ in good:
+        assert f.quality.inliers >= 12 and 0.0 < f.quality.inlier_ratio <= 1.0
+        assert 0.0 < f.quality.reprojection_rms_px < 10.0 and f.quality.valid_overlap >= 0.3
+        assert f.quality.matcher == "robust" and f.quality.time_ms > 0.0
+        assert 0.02 < f.eph_m < 5.0  # neither overconfident to nothing nor a huge ellipse
+
+
+def test_prior_offset_does_not_pull_the_fix(world: dict) -> None:
+    """A prior 30 m off (2 sigma) must give the same fix as a good prior, not one moved towards it."""
+    loc: RobustLocalizer = world["loc"]
+    rng = np.random.default_rng(31)
+    along = []
+    for s in world["shots"][:8]:
+        angle = rng.uniform(0.0, 2.0 * math.pi)
+        u = np.array([math.cos(angle), math.sin(angle)])
+        seed = int(rng.integers(1 << 30))
+        near = loc.locate(CameraFrame(0.0, s.image), _prior(s, np.random.default_rng(seed),
+                                                            (0.0, 0.0), sigma_m=15.0))
+        far = loc.locate(CameraFrame(0.0, s.image), _prior(s, np.random.default_rng(seed),
+                                                           tuple(30.0 * u), sigma_m=15.0))
+        if not (isinstance(near, VisionFix) and isinstance(far, VisionFix)):
+            continue
+        shift = np.array([far.north_m - near.north_m, far.east_m - near.east_m])
+        assert np.linalg.norm(shift) < max(0.3, 0.5 * near.eph_m), shift
+        along.append(float(_error(far, s)[:2] @ u))
+    assert len(along) >= 6
+    assert abs(np.mean(along)) < 0.5, along  # a pulled fix would sit metres towards the prior
+
+
+def test_fixed_attitude_mode_inflates_the_covariance(world: dict) -> None:
+    geo_map, camera = world["map"], world["camera"]
+    fixed = RobustLocalizer(geo_map, camera, refine_attitude=False)
+    rng = np.random.default_rng(32)
+    ratios, inside = [], []
+    for s in world["shots"][:6]:
+        seed = int(rng.integers(1 << 30))
+        a = fixed.locate(CameraFrame(0.0, s.image), _prior(s, np.random.default_rng(seed)))
+        b = world["loc"].locate(CameraFrame(0.0, s.image), _prior(s, np.random.default_rng(seed)))
+        if isinstance(a, VisionFix) and isinstance(b, VisionFix):
+            ratios.append(a.eph_m / b.eph_m)
+            inside.append(_nees(a, s) < CHI2_3_3SIGMA)
+    assert len(ratios) >= 5
+    assert np.median(ratios) > 2.0  # the AHRS error passed through into the fix, and is declared
+    assert np.mean(inside) >= 0.8
+
+
+def test_relocalisation_finds_a_lost_aircraft(world: dict) -> None:
+    loc: RobustLocalizer = world["loc"]
+    s = world["shots"][0]
+    rng = np.random.default_rng(33)
+    prior = _prior(s, rng, (120.0, -90.0), sigma_m=200.0, relocalise=True)
+    fix = loc.locate(CameraFrame(0.0, s.image), prior)
+    assert isinstance(fix, VisionFix), fix
+    assert math.hypot(*_error(fix, s)[:2]) < 3.0
+    # the same prior without relocalisation searches only its 3-sigma region and finds nothing
+    normal = loc.locate(CameraFrame(0.0, s.image), _prior(s, rng, (120.0, -90.0), sigma_m=8.0))
+    assert isinstance(normal, NoFix)
+
+
+def test_same_inputs_give_the_same_fix(world: dict) -> None:
+    loc: RobustLocalizer = world["loc"]
+    s = world["shots"][1]
+    a = loc.locate(CameraFrame(0.0, s.image), _prior(s, np.random.default_rng(5)))
+    b = loc.locate(CameraFrame(0.0, s.image), _prior(s, np.random.default_rng(5)))
+    assert isinstance(a, VisionFix) and isinstance(b, VisionFix)
+    assert (a.north_m, a.east_m, a.yaw_rad) == (b.north_m, b.east_m, b.yaw_rad)
+    assert np.array_equal(a.covariance, b.covariance)
+
+
+def test_result_dict_has_everything_locate_json_needs(world: dict) -> None:
+    loc: RobustLocalizer = world["loc"]
+    s = world["shots"][2]
+    fix = loc.locate(CameraFrame(3.5, s.image), _prior(s, np.random.default_rng(6)))
+    d = result_as_dict(fix, world["map"])
+    json.dumps(d)
+    for key in ("lat_deg", "lon_deg", "north_m", "east_m", "yaw_deg", "covariance",
+                "covariance_order", "eph_m", "inliers", "inlier_ratio", "reprojection_rms_px",
+                "time_ms", "status", "reason"):
+        assert key in d
+    assert d["status"] == "fix" and d["reason"] is None and d["t_s"] == 3.5
+    back = world["map"].ne_from_latlon(d["lat_deg"], d["lon_deg"])
+    assert np.allclose(back, [d["north_m"], d["east_m"]], atol=1e-3)
+    nofix = result_as_dict(loc.locate(CameraFrame(3.5, np.zeros_like(s.image)), _prior(
+        s, np.random.default_rng(6))), world["map"])
+    assert nofix["status"] == "no_fix" and nofix["reason"] == "unreadable_frame"
+
+
+# ------------------------------------------------------------------------------------- rejections
+def _locate(world: dict, image: np.ndarray, prior: LocalizerPrior) -> VisionFix | NoFix:
+    return world["loc"].locate(CameraFrame(0.0, image), prior)
+
+
+def test_uniform_frame_is_featureless(world: dict) -> None:
+    s = world["shots"][0]
+    out = _locate(world, np.full_like(s.image, 127), _prior(s, np.random.default_rng(1)))
+    assert isinstance(out, NoFix) and out.reason == NoFixReason.FEATURELESS
+
+
+def test_black_frame_is_unreadable(world: dict) -> None:
+    s = world["shots"][0]
+    out = _locate(world, np.zeros_like(s.image), _prior(s, np.random.default_rng(1)))
+    assert isinstance(out, NoFix) and out.reason == NoFixReason.UNREADABLE_FRAME
+
+
+def test_heavily_blurred_frame_is_featureless(world: dict) -> None:
+    s = world["shots"][0]
+    blurred = cv2.GaussianBlur(s.image, (0, 0), 10.0)
+    assert frame_sharpness(cv2.cvtColor(blurred, cv2.COLOR_BGR2GRAY)) < 0.006
+    out = _locate(world, blurred, _prior(s, np.random.default_rng(1)))
+    assert isinstance(out, NoFix) and out.reason == NoFixReason.FEATURELESS, out
+
+
+def test_wrong_size_or_type_of_image_is_unreadable(world: dict) -> None:
+    s = world["shots"][0]
+    prior = _prior(s, np.random.default_rng(1))
+    out = _locate(world, s.image[:200, :300], prior)
+    assert isinstance(out, NoFix) and out.reason == NoFixReason.UNREADABLE_FRAME
+
+    class NotAFrame:  # bypasses CameraFrame's own validation: a float image must not raise
+        t_s = 0.0
+        image = s.image.astype(np.float32)
+
+    out = world["loc"].locate(NotAFrame(), prior)  # type: ignore[arg-type]
+    assert isinstance(out, NoFix) and out.reason == NoFixReason.UNREADABLE_FRAME
+
+
+def test_frame_over_the_map_gap_is_rejected(world: dict) -> None:
+    geo_map, camera, sim = world["map"], world["camera"], world["sim"]
+    # the procedural map's gap is its north-east tile; look into it from above its middle
+    R = nav_R_body_from_euler(0.0, 0.0, math.radians(45.0))
+    image, _ = sim.render(R, (130.0, 130.0), 90.0, np.random.default_rng(2))
+    shot = Shot(image, 130.0, 130.0, math.radians(45.0), 0.0, 0.0, 90.0)
+    assert footprint_valid_fraction(geo_map, camera, R, (130.0, 130.0), 90.0) < 0.3
+    out = _locate(world, image, _prior(shot, np.random.default_rng(2)))
+    assert isinstance(out, NoFix) and out.reason == NoFixReason.MAP_GAP, out
+
+
+def test_off_map_prior_is_rejected(world: dict) -> None:
+    s = world["shots"][0]
+    out = _locate(world, s.image, _prior(s, np.random.default_rng(3), (2000.0, -1500.0)))
+    assert isinstance(out, NoFix) and out.reason == NoFixReason.OFF_MAP, out
+    assert out.quality.valid_overlap == 0.0
+
+
+def test_camera_looking_above_the_horizon_is_rejected(world: dict) -> None:
+    s = world["shots"][0]
+    prior = _prior(s, np.random.default_rng(4))
+    prior = LocalizerPrior(0.0, prior.north_m, prior.east_m, prior.covariance_ne, 0.0,
+                           math.radians(70.0), prior.yaw_rad, prior.height_agl_m)
+    out = _locate(world, s.image, prior)
+    assert isinstance(out, NoFix) and out.reason == NoFixReason.ABOVE_HORIZON
+
+
+# ------------------------------------------------------------------------------ other cameras
+def test_lens_distortion_and_sift(world: dict) -> None:
+    geo_map = world["map"]
+    camera = CameraModel.default().with_mount(k1=-0.15, k2=0.04, tilt_down_deg=55.0)
+    sim = SimulatedCamera(camera, world["sim"].source, supersample=1)
+    s0 = world["shots"][3]
+    R = nav_R_body_from_euler(s0.roll_rad, s0.pitch_rad, s0.yaw_rad)
+    image, _ = sim.render(R, (s0.north_m, s0.east_m), s0.height_m, np.random.default_rng(7))
+    shot = Shot(image, s0.north_m, s0.east_m, s0.yaw_rad, s0.roll_rad, s0.pitch_rad, s0.height_m)
+    fix = RobustLocalizer(geo_map, camera).locate(CameraFrame(0.0, image),
+                                                  _prior(shot, np.random.default_rng(8)))
+    assert isinstance(fix, VisionFix), fix
+    assert math.hypot(*_error(fix, shot)[:2]) < 2.0 and _nees(fix, shot) < CHI2_3_3SIGMA
+    from fusion.config import VisionConfig
+
+    sift = RobustLocalizer(geo_map, world["camera"], VisionConfig(detector="sift", max_features=800))
+    s1 = world["shots"][4]
+    fix = sift.locate(CameraFrame(0.0, s1.image), _prior(s1, np.random.default_rng(9)))
+    assert isinstance(fix, VisionFix), fix
+    assert math.hypot(*_error(fix, s1)[:2]) < 2.0

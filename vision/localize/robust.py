@@ -1,0 +1,586 @@
+"""The robust real-time localiser (``--matcher robust``): rectify, match, verify, solve, covariance.
+
+Frames and units of ``docs/conventions.md`` (map NED metres, body FRD, OpenCV camera, radians).
+One frame:
+
+1. **Read** — grey, the camera's size, not black, not uniform; else ``NoFix`` (never raises for
+   a bad image).
+2. **Prior footprint** (prior position, attitude, height; horizon cut) must exist
+   (``ABOVE_HORIZON``) and be at least ``min_valid_overlap`` on valid imagery (``OFF_MAP`` /
+   ``MAP_GAP`` by the majority of the rest).
+3. **Rectify** the camera image (undistorted first through cached OpenCV maps) onto a ground grid
+   at the prior pose, "up" along the camera's look azimuth (the footprint fills ~60 % of its box
+   instead of ~45 % north-up), at the resolution ``g`` of a map feature-grid level
+   ``g0 sqrt(2)^k`` (``g0`` = map gsd): the first level at or above both the median camera-pixel
+   footprint and ``sqrt(box area / max_raster_px)``. A pose error in north/east/yaw (height) only
+   moves/rotates (scales) this view, so a **similarity** relates it to the map.
+4. **Detect** ORB (default, one pyramid level — see :class:`~vision.localize.features.DetectorSpec`
+   for the measured level-1 coordinate bias) or SIFT; the map's features at the same ``g`` come
+   from a lazily filled, cached :class:`~vision.localize.features.MapFeatureGrid`.
+5. **Match** (ratio test) in two stages: the ``coarse_features`` strongest camera features, each
+   only against map features within its search radius (``search_sigma`` × prior position sigma,
+   root-sum-square with the displacement a yaw, roll/pitch and height error causes at its range),
+   a seeded 2-point similarity MSAC; then *every* feature guided to where the similarity puts it
+   (radius ``2 tau + 2 g``). The prior only chooses where to look.
+6. **Solve** north, east, yaw — and by default roll, pitch and height with the prior's attitude
+   and height as Gaussian priors (``refine_attitude``) — by Gauss–Newton on the **pixel**
+   residuals of all inliers (:mod:`vision.localize.solve`) from the similarity's start; re-select
+   inliers among all matches by their pixel residual and re-solve. The prior position never enters
+   the cost, so the fix is not pulled towards it (tested).
+7. **Covariance** from the solve's information with the pixel noise model of
+   :func:`~vision.localize.solve.pixel_covariances` (scaled by the a-posteriori variance factor
+   when above 1). With ``refine_attitude=False`` it is inflated by ``J_a diag(sigma_roll,
+   sigma_pitch, sigma_height)^2 J_a^T`` (the prior's ``sigma_*`` fields); with the attitude solved
+   the marginal of the 6-unknown solve already contains that term, reduced by what the image
+   knows about the attitude.
+8. **Reject** with a reason: too few matches/inliers, degenerate inlier spread, a solution outside
+   the search region (``INCONSISTENT``); a failing blurred frame is ``FEATURELESS``.
+
+Relocalisation (``prior.relocalise``): the ``search_sigma`` box of the prior clipped to the map
+(the whole map when lost) at a ``sqrt(2)`` coarser level, tiled by at most ``max_reloc_windows``
+window centres; each window matches the ``reloc_features`` strongest camera features against
+the map features in an annulus at their range from the window centre (any rotation), verified
+by a similarity; the best three windows seed ordinary registrations with a tight prior.
+
+Measured (shared 2-core VM, ``cv2.setNumThreads(1)``, 640×480, simcam ``perturbed``, unseen
+seeds, 120 frames on the procedural map): fix rate 100 %, mean error 0.42 m, 50/95/99 % ellipse
+coverage 0.55/0.97/0.99 (0.43/0.93/0.98 with 1.5× the claimed attitude/height errors); with
+``refine_attitude=False`` 4.5 m and 0.45/0.96/1.00 (0.31/0.69/0.85 at 1.5×). On the real Turku
+tiles (2 × 40 frames) fix rate 92-98 %, mean 0.6-0.8 m, 95 % coverage 0.87-0.95. ``hard``: mean
+1.1 m, 95 % coverage 0.86 (overconfident: correlated scene errors are not modelled). Thread CPU
+per warm frame: median 33 ms, p99 39 ms (rectify+ORB ~13, match ~10, MSAC ~1, solve ~6; 1000
+features: 27 / 33 ms): the 10 ms target is not met on this machine.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from dataclasses import dataclass, field
+from functools import lru_cache
+from typing import Any
+
+import cv2
+import numpy as np
+from numpy.typing import NDArray
+
+from fusion.config import SensorConfig, VisionConfig
+from fusion.errors import InputError
+from fusion.localizer import LocalizerPrior
+from fusion.rotations import nav_R_body_from_euler, wrap_pi
+from fusion.types import CameraFrame, FixQuality, NoFix, NoFixReason, VisionFix
+from vision.camera import CameraModel
+from vision.footprint import cut_sine, footprint_polygon, grid_rays, image_from_ground_homography
+from vision.localize.features import (
+    DetectorSpec,
+    Features,
+    GroundFeatures,
+    MapFeatureGrid,
+    Matches,
+    RectifiedView,
+    box_area_m2,
+    detect,
+    frame_sharpness,
+    look_azimuth,
+    match_annulus,
+    match_gated,
+    rectify_gray,
+)
+from vision.localize.solve import (
+    PoseSolution,
+    Similarity,
+    attitude_jacobian,
+    distort_pixels,
+    inflate,
+    normalized_sq,
+    pixel_covariances,
+    pixel_ground_size_m,
+    ransac_similarity,
+    solve_pose,
+)
+from vision.maps.base import Coverage, GeoMap
+
+FloatArray = NDArray[np.float64]
+_EMPTY = Matches(np.zeros(0, np.intp), np.zeros(0, np.intp), np.zeros(0))
+
+
+@dataclass(frozen=True, slots=True, eq=False)
+class Registration:
+    """What the last registration saw (plots, benchmarks, debugging; not part of the fix):
+    camera pixels ``uv_px`` and map ground points ``ground_ne_m`` of the matches, the final
+    ``inliers``, the rectification ``gsd_m``, keypoint counts, and stage CPU times (ms)."""
+
+    uv_px: FloatArray
+    ground_ne_m: FloatArray
+    inliers: NDArray[np.bool_]
+    gsd_m: float
+    camera_keypoints: int
+    map_keypoints: int
+    similarity: Similarity
+    solution: PoseSolution
+    timing_ms: dict[str, float] = field(default_factory=dict)
+
+
+class _Reject(Exception):  # noqa: N818 (internal control flow, never escapes locate)
+    def __init__(self, reason: NoFixReason, detail: str, **quality: Any) -> None:
+        super().__init__(detail)
+        self.reason, self.detail, self.quality = reason, detail, quality
+
+
+@lru_cache(maxsize=4)
+def _undistort_maps(camera: CameraModel) -> tuple[NDArray[np.float32], NDArray[np.float32]]:
+    return cv2.initUndistortRectifyMap(camera.K, camera.dist_coeffs, None, camera.K,
+                                       (camera.width, camera.height), cv2.CV_32FC1)
+
+
+@dataclass(frozen=True, slots=True)
+class _Margins:
+    """Search-region sizes from the prior: ``k``-sigma position (m), yaw, attitude (rad), height
+    (m); the 1-sigma attitude; the similarity scale bounds."""
+
+    position_m: float
+    yaw_rad: float
+    att_rad: float
+    att_1sigma_rad: float
+    height_m: float
+    scale_lo: float
+    scale_hi: float
+
+    @classmethod
+    def of(cls, prior: LocalizerPrior, k: float) -> _Margins:
+        h = prior.height_agl_m
+        sig = math.sqrt(max(float(np.linalg.eigvalsh(prior.covariance_ne).max()), 0.0))
+        att = max(prior.sigma_roll_rad, prior.sigma_pitch_rad)
+        dh = k * prior.sigma_height_m
+        lo = max(0.5, (h - dh) / h - 0.1)
+        hi = min(2.0, (h + dh) / max(h - dh, 0.5 * h) + 0.1)
+        return cls(k * sig, min(k * prior.sigma_yaw_rad, math.pi), k * att, att, dh, 1 / hi, 1 / lo)
+
+    def radius(self, rho: FloatArray, h: float) -> FloatArray:
+        """Ground search radius (m) at horizontal range ``rho`` from the nadir: root-sum-square of
+        the displacements of position, yaw (``rho dyaw``), roll/pitch (``datt (h^2 + rho^2) / h``)
+        and height (``dh rho / h``) errors."""
+        return np.sqrt(self.position_m**2 + (rho * min(self.yaw_rad, 1.0)) ** 2
+                       + (self.att_rad * (h * h + rho**2) / h) ** 2 + (self.height_m * rho / h) ** 2)
+
+
+@dataclass(frozen=True, slots=True, eq=False)
+class _View:
+    """A rectified, detected camera view at a prior pose."""
+
+    R: FloatArray
+    poly: FloatArray
+    view: RectifiedView
+    grid: MapFeatureGrid
+    feats: Features
+    ne: FloatArray  # keypoints on the ground at the prior pose (N, 2)
+    rho: FloatArray  # their horizontal range from the prior nadir (N,)
+
+
+class RobustLocalizer:
+    """ORB/SIFT registration of a frame against the map with an honest 3×3 covariance.
+
+    Parameters beyond :class:`fusion.config.VisionConfig` (documented defaults, candidates for
+    the config): ``max_raster_px`` pixel budget of the rectified view's box; ``min_valid_overlap``
+    share of the prior footprint on valid imagery; ``min_keypoints`` (default
+    ``max(3 min_inliers, 40)``); ``map_density`` map features per camera feature per area;
+    ``orb_levels``; ``fast_threshold``; ``refine_attitude`` (solve roll/pitch/height with priors);
+    ``scale_by_residuals`` (a-posteriori variance factor); ``coarse_features`` (first matching
+    stage); ``min_sharpness`` (blur diagnosis); ``max_reloc_windows``, ``reloc_features``;
+    ``seed`` of the MSAC generator (re-seeded per frame from its time: reproducible).
+    ``sensors`` is kept for the navigator's interface: the covariance uses the prior's
+    ``sigma_*`` fields, which the navigator fills from it.
+    """
+
+    name = "robust"
+
+    def __init__(self, geo_map: GeoMap, camera: CameraModel, config: VisionConfig | None = None,
+                 sensors: SensorConfig | None = None, *, max_raster_px: int = 200_000,
+                 min_valid_overlap: float = 0.3, min_keypoints: int | None = None,
+                 map_density: float = 1.0, orb_levels: int = 1, fast_threshold: int = 6,
+                 refine_attitude: bool = True, scale_by_residuals: bool = True,
+                 coarse_features: int = 400, min_sharpness: float = 0.006,
+                 max_reloc_windows: int = 64, reloc_features: int = 400, seed: int = 0) -> None:
+        if not isinstance(geo_map, GeoMap) or not isinstance(camera, CameraModel):
+            raise InputError("robust localiser: needs a GeoMap and a CameraModel")
+        if not 10_000 <= max_raster_px <= 20_000_000:
+            raise InputError(f"robust localiser: max_raster_px {max_raster_px} out of range")
+        if not (0.0 <= min_valid_overlap <= 1.0 and map_density > 0 and max_reloc_windows >= 1):
+            raise InputError("robust localiser: need min_valid_overlap in [0, 1], map_density > 0, "
+                             "max_reloc_windows >= 1")
+        self.geo_map, self.camera = geo_map, camera
+        self.config = cfg = VisionConfig() if config is None else config
+        self.sensors = SensorConfig() if sensors is None else sensors
+        self.spec = DetectorSpec(cfg.detector, n_levels=orb_levels, fast_threshold=fast_threshold)
+        self.max_raster_px, self.min_valid_overlap = int(max_raster_px), float(min_valid_overlap)
+        self.min_keypoints = max(3 * cfg.min_inliers, 40) if min_keypoints is None else min_keypoints
+        self.map_density, self.refine_attitude = float(map_density), bool(refine_attitude)
+        self.scale_by_residuals, self.coarse_features = bool(scale_by_residuals), coarse_features
+        self.min_sharpness, self.seed = float(min_sharpness), int(seed)
+        self.max_reloc_windows, self.reloc_features = int(max_reloc_windows), int(reloc_features)
+        #: bucket sizes (m) of the wide and the guided matching stage, measured best on the VM
+        #: (~50-100 us of numpy per bucket against ~12 ns per descriptor pair)
+        self.bucket_m = (64.0, 48.0)
+        self._map_gsd_m = geo_map.gsd_m
+        self._grids: dict[int, MapFeatureGrid] = {}
+        self._detector = self.spec.create(cfg.max_features)
+        self.last: Registration | None = None
+
+    # ------------------------------------------------------------------------------ public API
+    def locate(self, frame: CameraFrame, prior: LocalizerPrior) -> VisionFix | NoFix:
+        """Register ``frame`` around ``prior`` (module docstring). Never raises for a bad image;
+        raises :class:`InputError` only for a prior with non-finite values or height <= 0."""
+        t0 = time.thread_time()
+        self.last = None
+        _check_prior(prior)
+        t_s = float(getattr(frame, "t_s", prior.t_s))
+        gray: NDArray[np.uint8] | None = None
+        try:
+            gray = self._read_frame(frame)
+            fix = (self._relocalise if prior.relocalise else self._register)(gray, prior, t_s)
+        except _Reject as rej:
+            if rej.reason == NoFixReason.TOO_FEW_INLIERS and gray is not None:
+                sharp = frame_sharpness(gray)
+                if sharp < self.min_sharpness:
+                    rej = _Reject(NoFixReason.FEATURELESS, f"blurred frame (sharpness {sharp:.4f} "
+                                  f"< {self.min_sharpness}); {rej.detail}", **rej.quality)
+            q = FixQuality(time_ms=_lap(t0), matcher=self.name, **rej.quality)
+            return NoFix(t_s, rej.reason, rej.detail, q)
+        q = fix.quality
+        return VisionFix(fix.t_s, fix.north_m, fix.east_m, fix.covariance, fix.yaw_rad,
+                         FixQuality(q.inliers, q.matches, q.inlier_ratio, q.reprojection_rms_px,
+                                    q.valid_overlap, _lap(t0), self.name))
+
+    def precompute(self, box: tuple[float, float, float, float] | None = None,
+                   gsd_m: float | None = None) -> int:
+        """Fill the map feature grid of the level for ``gsd_m`` (default: a nadir view from
+        100 m) over ``box`` (north_min, north_max, east_min, east_max; default the whole map)."""
+        g = gsd_m if gsd_m is not None else 100.0 / self.camera.fx
+        return self._grid(self._level_for(g)).precompute(box)
+
+    # ------------------------------------------------------------------------------ stages
+    def _read_frame(self, frame: CameraFrame) -> NDArray[np.uint8]:
+        img, cam = getattr(frame, "image", None), self.camera
+        if not isinstance(img, np.ndarray) or img.dtype != np.uint8 or img.size == 0:
+            raise _Reject(NoFixReason.UNREADABLE_FRAME, "image is not a non-empty uint8 array")
+        if img.ndim == 3 and img.shape[2] == 3:
+            gray = cv2.cvtColor(img, cv2.COLOR_BGR2GRAY)
+        elif img.ndim == 2:
+            gray = img
+        else:
+            raise _Reject(NoFixReason.UNREADABLE_FRAME, f"image shape {img.shape} is not H×W(×3)")
+        if gray.shape != (cam.height, cam.width):
+            raise _Reject(NoFixReason.UNREADABLE_FRAME, f"image is {gray.shape[1]}x"
+                          f"{gray.shape[0]}, camera is {cam.width}x{cam.height}")
+        mean, std = cv2.meanStdDev(gray)
+        if float(gray.max()) < 12 or float(mean[0, 0]) < 4.0:
+            raise _Reject(NoFixReason.UNREADABLE_FRAME, "black frame")
+        if float(std[0, 0]) < 2.0:
+            raise _Reject(NoFixReason.FEATURELESS, f"uniform frame (grey std {std[0, 0]:.2f})")
+        if cam.has_distortion:
+            mx, my = _undistort_maps(cam)
+            gray = cv2.remap(gray, mx, my, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
+        return gray
+
+    def _level_for(self, gsd_m: float) -> int:
+        return max(0, int(math.ceil(2.0 * math.log2(max(gsd_m, 1e-9) / self._map_gsd_m) - 0.05)))
+
+    def _grid(self, level: int) -> MapFeatureGrid:
+        grid = self._grids.get(level)
+        if grid is None:
+            # camera features per raster px at the typical valid share (~45 %) of the raster box
+            density = self.config.max_features / (0.45 * self.max_raster_px)
+            per_cell = max(int(round(self.map_density * density * 256 * 256)), 50)
+            grid = MapFeatureGrid(self.geo_map, self.spec, self._map_gsd_m * 2.0 ** (level / 2.0),
+                                  per_cell)
+            self._grids[level] = grid
+        return grid
+
+    def _view(self, gray: NDArray[np.uint8], prior: LocalizerPrior, coarsen: int) -> _View:
+        """Footprint, level, rectification and detection at the prior pose."""
+        cfg, cam = self.config, self.camera
+        R = nav_R_body_from_euler(prior.roll_rad, prior.pitch_rad, prior.yaw_rad)
+        ne, h = (prior.north_m, prior.east_m), prior.height_agl_m
+        poly = footprint_polygon(cam, R, ne, h, cfg.max_slant_range_m, cfg.min_depression_deg)
+        if len(poly) < 3:
+            raise _Reject(NoFixReason.ABOVE_HORIZON, "no ground inside the horizon cut in view")
+        up = look_azimuth((R @ cam.body_R_cam)[:, 2], prior.yaw_rad)
+        g_need = max(_median_footprint_m(cam, R, h, cfg),
+                     math.sqrt(box_area_m2(poly, up) / self.max_raster_px))
+        grid = self._grid(self._level_for(g_need) + coarsen)
+        view = rectify_gray(gray, image_from_ground_homography(cam, R, ne, h), poly, grid.gsd_m,
+                            8, up)
+        feats = detect(self.spec, self._detector, view.gray, view.mask)
+        if len(feats) < self.min_keypoints:
+            raise _Reject(NoFixReason.FEATURELESS, f"{len(feats)} keypoints in the camera view "
+                          f"(need {self.min_keypoints})")
+        kp_ne = view.ne_from_pixel(feats.xy_px)
+        rho = np.hypot(kp_ne[:, 0] - ne[0], kp_ne[:, 1] - ne[1])
+        return _View(R, poly, view, grid, feats, kp_ne, rho)
+
+    def _register(self, gray: NDArray[np.uint8], prior: LocalizerPrior, t_s: float,
+                  wide: bool = False) -> VisionFix:
+        cfg, timing = self.config, {}
+        t = time.thread_time()
+        overlap = self._check_coverage(prior, strict=not wide)
+        try:
+            v = self._view(gray, prior, 0)
+        except _Reject as rej:
+            raise _Reject(rej.reason, rej.detail, valid_overlap=overlap) from None
+        timing["rectify+detect"] = _lap(t)
+        m = _Margins.of(prior, cfg.search_sigma)
+        radius = m.radius(v.rho, prior.height_agl_m) + 3.0 * v.grid.gsd_m
+        r = float(radius.max())
+        t = time.thread_time()
+        map_f = v.grid.features_in_box(float(v.ne[:, 0].min()) - r, float(v.ne[:, 0].max()) + r,
+                                       float(v.ne[:, 1].min()) - r, float(v.ne[:, 1].max()) + r)
+        timing["map"] = _lap(t)
+        if len(map_f) < self.min_keypoints:
+            raise _Reject(NoFixReason.FEATURELESS, f"{len(map_f)} map keypoints in the search "
+                          "region", valid_overlap=overlap)
+        t = time.thread_time()
+        matches, sim, inl0 = self._match(prior, t_s, v, radius, map_f, m, overlap, timing)
+        timing["match"] = _lap(t) - timing.get("msac", 0.0)
+        return self._solve(prior, t_s, v, map_f, matches, sim, inl0, overlap, m, timing)
+
+    def _match(self, prior: LocalizerPrior, t_s: float, v: _View, radius: FloatArray,
+               map_f: GroundFeatures, m: _Margins, overlap: float,
+               timing: dict[str, float]) -> tuple[Matches, Similarity, NDArray[np.bool_]]:
+        """Wide stage (strongest ``coarse_features``; all features if that fails) + MSAC, then
+        the guided stage; returns the matches, the similarity and which matches it explains."""
+        cfg, cam, g, h = self.config, self.camera, v.grid.gsd_m, prior.height_agl_m
+        f_cam = pixel_ground_size_m(v.rho, h, cam)
+        tilt = 0.5 * m.att_1sigma_rad * (h * h + v.rho**2) / h
+        rng = np.random.default_rng(np.random.SeedSequence([self.seed, int(abs(t_s) * 1e3)]))
+
+        def tau_of(mt: Matches) -> FloatArray:  # MSAC threshold (m): both detections + tilt slack
+            q, tr = mt.query, mt.train
+            return cfg.ransac_threshold_px * np.hypot(np.maximum(g * v.feats.scale[q], f_cam[q]),
+                                                      g * map_f.scale[tr]) + tilt[q]
+
+        stages = [np.arange(len(v.feats))]
+        if self.coarse_features < len(v.feats):
+            stages.insert(0, np.argsort(-v.feats.response)[: self.coarse_features])
+        sim, first = None, _EMPTY
+        for sel in stages:
+            mt = match_gated(v.ne[sel], v.feats.descriptors[sel], radius[sel], map_f,
+                             self.spec.norm, cfg.ratio_test, self.bucket_m[0])
+            first = Matches(sel[mt.query], mt.train, mt.distance)
+            if len(first) >= cfg.min_inliers:
+                t = time.thread_time()
+                sim = ransac_similarity(v.ne[first.query], map_f.ne_m[first.train], tau_of(first),
+                                        rng, (m.scale_lo, m.scale_hi), m.yaw_rad + 0.05,
+                                        min_separation_m=max(5.0 * g, 2.0))
+                timing["msac"] = timing.get("msac", 0.0) + _lap(t)
+                if sim is not None and np.count_nonzero(sim.inliers) >= cfg.min_inliers:
+                    break
+                sim = None
+        if sim is None:
+            n = len(first)
+            what = f"{n} putative matches" if n < cfg.min_inliers else \
+                f"too few RANSAC inliers among {n} matches"
+            raise _Reject(NoFixReason.TOO_FEW_INLIERS, f"{what} (need {cfg.min_inliers})",
+                          matches=n, valid_overlap=overlap)
+        pred = sim.apply(v.ne)
+        reach = 2.0 * (cfg.ransac_threshold_px * math.sqrt(2.0)
+                       * np.maximum(g * v.feats.scale, f_cam) + tilt) + 2.0 * g
+        guided = match_gated(pred, v.feats.descriptors, reach, map_f, self.spec.norm,
+                             cfg.ratio_test, self.bucket_m[1])
+        if len(guided) < len(first):
+            return first, sim, sim.inliers
+        err = np.hypot(*(pred[guided.query] - map_f.ne_m[guided.train]).T)
+        return guided, sim, err < tau_of(guided)
+
+    def _solve(self, prior: LocalizerPrior, t_s: float, v: _View, map_f: GroundFeatures,
+               matches: Matches, sim: Similarity, inl: NDArray[np.bool_], overlap: float,
+               m: _Margins, timing: dict[str, float]) -> VisionFix:
+        """Pixel-space least squares from the similarity's start, inlier re-selection, covariance."""
+        cfg, cam, g, h = self.config, self.camera, v.grid.gsd_m, prior.height_agl_m
+        t = time.thread_time()
+        n_match, q, tr = len(matches), matches.query, matches.train
+        uv = distort_pixels(cam, v.view.image_pixels(v.feats.xy_px[q]))
+        ground = map_f.ne_m[tr]
+        c0 = sim.apply(np.array([[prior.north_m, prior.east_m]]))[0]
+        x0 = np.array([c0[0], c0[1], prior.yaw_rad + sim.angle_rad])
+        S = pixel_covariances(cam, x0, prior.roll_rad, prior.pitch_rad, h, ground,
+                              v.feats.scale[q], map_f.scale[tr], g, cfg.pixel_sigma_px)
+        sig_a = (prior.sigma_roll_rad, prior.sigma_pitch_rad, prior.sigma_height_m)
+        refine = self.refine_attitude and min(sig_a) > 1e-6
+        k2 = (cfg.ransac_threshold_px / cfg.pixel_sigma_px) ** 2
+        sol: PoseSolution | None = None
+        for rnd in range(4):
+            n_in = int(np.count_nonzero(inl))
+            base = dict(inliers=n_in, matches=n_match, inlier_ratio=n_in / n_match,
+                        valid_overlap=overlap)
+            if n_in < cfg.min_inliers:
+                raise _Reject(NoFixReason.TOO_FEW_INLIERS, f"{n_in} inliers after the pixel-space "
+                              f"solve (need {cfg.min_inliers})", **base)
+            try:
+                sol = solve_pose(cam, uv[inl], ground[inl], prior.roll_rad, prior.pitch_rad, h,
+                                 x0, S[inl], scale_by_residuals=self.scale_by_residuals,
+                                 tol_m=1e-4, attitude_sigmas=sig_a if refine else None)
+            except InputError as exc:
+                raise _Reject(NoFixReason.DEGENERATE_GEOMETRY, str(exc), **base) from None
+            x0 = sol.x
+            if rnd == 3:
+                break
+            # re-select among ALL matches by the pixel residual (robust scale of the inliers)
+            nsq = normalized_sq(cam, sol, uv, ground, S)
+            new = nsq <= k2 * max(1.0, float(np.median(nsq[inl])) / (2.0 * math.log(2.0)))
+            if np.array_equal(new, inl):
+                break
+            inl = new
+        assert sol is not None
+        timing["solve"] = _lap(t)
+        n_in = int(np.count_nonzero(inl))
+        quality: dict[str, Any] = dict(inliers=n_in, matches=n_match, inlier_ratio=n_in / n_match,
+                                       reprojection_rms_px=sol.rms_px, valid_overlap=overlap)
+        self.last = Registration(uv, ground, inl, g, len(v.feats), len(map_f), sim, sol, timing)
+        spread = _min_spread_m(ground[inl])
+        if spread < max(4.0 * g, 3.0):
+            raise _Reject(NoFixReason.DEGENERATE_GEOMETRY, f"inliers nearly collinear (spread "
+                          f"{spread:.1f} m)", **quality)
+        if sol.attitude_solved:
+            cov = sol.covariance
+        else:
+            cov = inflate(sol.covariance, attitude_jacobian(cam, uv[inl], ground[inl], sol, S[inl]),
+                          sig_a)
+        off = math.hypot(sol.north_m - prior.north_m, sol.east_m - prior.east_m)
+        allowed = m.position_m + 3.0 * math.sqrt(float(cov[0, 0] + cov[1, 1])) + 5.0
+        if off > allowed:
+            raise _Reject(NoFixReason.INCONSISTENT, f"solution {off:.0f} m from the prior, outside "
+                          f"the {allowed:.0f} m search region", **quality)
+        return VisionFix(t_s, sol.north_m, sol.east_m, cov, wrap_pi(sol.yaw_rad),
+                         FixQuality(**quality, matcher=self.name))
+
+    def _check_coverage(self, prior: LocalizerPrior, strict: bool) -> float:
+        """Valid share of the prior footprint (24×24 image samples inside the horizon cut)."""
+        cfg, cam, h = self.config, self.camera, prior.height_agl_m
+        R = nav_R_body_from_euler(prior.roll_rad, prior.pitch_rad, prior.yaw_rad)
+        _, rays = grid_rays(cam, 24)
+        nav = rays @ (R @ cam.body_R_cam).T
+        nav = nav[nav[:, 2] >= cut_sine(h, cfg.max_slant_range_m, cfg.min_depression_deg)]
+        if len(nav) == 0:
+            raise _Reject(NoFixReason.ABOVE_HORIZON, "no ground inside the horizon cut in view")
+        s = h / nav[:, 2]
+        codes = self.geo_map.coverage_at_ne(np.stack([prior.north_m + s * nav[:, 0],
+                                                      prior.east_m + s * nav[:, 1]], axis=1))
+        overlap = float(np.count_nonzero(codes == Coverage.VALID)) / len(codes)
+        if strict and overlap < self.min_valid_overlap:
+            invalid = codes[codes != Coverage.VALID]
+            off = np.count_nonzero(invalid == Coverage.OFF_MAP) >= 0.5 * len(invalid)
+            raise _Reject(NoFixReason.OFF_MAP if off else NoFixReason.MAP_GAP,
+                          f"only {overlap:.0%} of the footprint is on valid map imagery",
+                          valid_overlap=overlap)
+        return overlap
+
+    # ------------------------------------------------------------------------------ relocalise
+    def _relocalise(self, gray: NDArray[np.uint8], prior: LocalizerPrior, t_s: float) -> VisionFix:
+        cfg, h = self.config, prior.height_agl_m
+        v = self._view(gray, prior, 1)
+        g, ne = v.grid.gsd_m, np.array([prior.north_m, prior.east_m])
+        top = np.argsort(-v.feats.response)[: self.reloc_features]
+        rel, rho, desc = v.ne[top] - ne, v.rho[top], v.feats.descriptors[top]
+        r_fp = float(np.hypot(*(v.poly - ne).T).max())
+        half = cfg.search_sigma * math.sqrt(float(np.linalg.eigvalsh(prior.covariance_ne).max()))
+        b = self.geo_map.bounds_ne
+        box = (max(b[0], ne[0] - half), min(b[1], ne[0] + half), max(b[2], ne[1] - half),
+               min(b[3], ne[1] + half))
+        if box[0] >= box[1] or box[2] >= box[3]:
+            raise _Reject(NoFixReason.OFF_MAP, "the relocalisation region misses the map")
+        step = max(30.0, math.sqrt((box[1] - box[0]) * (box[3] - box[2]) / self.max_reloc_windows))
+        centres = np.array([(n, e) for n in np.arange(box[0] + step / 2, box[1] + step / 2, step)
+                            for e in np.arange(box[2] + step / 2, box[3] + step / 2, step)])
+        centres = centres[np.argsort(np.hypot(*(centres - ne).T))][: self.max_reloc_windows]
+        m = _Margins.of(prior, cfg.search_sigma)
+        delta = step * math.sqrt(0.5) + 0.05 * r_fp + m.att_rad * (h * h + r_fp**2) / h + 5.0
+        tau = cfg.ransac_threshold_px * 2.0 * g + 0.5 * m.att_1sigma_rad * (h * h + rho**2) / h
+        need = max(6, cfg.min_inliers // 2)  # a window only proposes; the registration verifies
+        found: list[tuple[int, float, float, float]] = []
+        for c in centres:
+            reach = r_fp + delta
+            map_f = v.grid.features_in_box(c[0] - reach, c[0] + reach, c[1] - reach, c[1] + reach)
+            mt = _EMPTY if len(map_f) < need else match_annulus(
+                rho, desc, map_f, c, delta, self.spec.norm, cfg.ratio_test, 20.0)
+            if len(mt) < need:
+                continue
+            rng = np.random.default_rng(np.random.SeedSequence([self.seed, len(mt), 7]))
+            sim = ransac_similarity(rel[mt.query] + c, map_f.ne_m[mt.train], tau[mt.query], rng,
+                                    (m.scale_lo, m.scale_hi), min_separation_m=5 * g)
+            if sim is not None and np.count_nonzero(sim.inliers) >= need:
+                nadir = sim.apply(c[None, :])[0]
+                found.append((int(np.count_nonzero(sim.inliers)), float(nadir[0]),
+                              float(nadir[1]), sim.angle_rad))
+        if not found:
+            raise _Reject(NoFixReason.TOO_FEW_INLIERS, f"relocalisation found no window with "
+                          f"{need} inliers ({len(centres)} windows)")
+        last = _Reject(NoFixReason.TOO_FEW_INLIERS, "relocalisation failed")
+        for _, fn, fe, angle in sorted(found, reverse=True)[:3]:
+            seed_prior = LocalizerPrior(
+                prior.t_s, fn, fe, np.eye(2) * (4.0 * g + 5.0) ** 2, prior.roll_rad,
+                prior.pitch_rad, wrap_pi(prior.yaw_rad + angle), h, prior.sigma_roll_rad,
+                prior.sigma_pitch_rad, math.radians(3.0), prior.sigma_height_m)
+            try:
+                return self._register(gray, seed_prior, t_s, wide=True)
+            except _Reject as rej:
+                last = rej
+        raise last
+
+
+# ----------------------------------------------------------------------------------------- helpers
+
+
+def _lap(t: float) -> float:
+    return (time.thread_time() - t) * 1e3
+
+
+def _check_prior(prior: LocalizerPrior) -> None:
+    vals = (prior.north_m, prior.east_m, prior.roll_rad, prior.pitch_rad, prior.yaw_rad,
+            prior.height_agl_m)
+    if not all(math.isfinite(v) for v in vals):
+        raise InputError("robust localiser: prior position/attitude/height must be finite")
+    if prior.height_agl_m <= 0.0:
+        raise InputError(f"robust localiser: prior height {prior.height_agl_m} m must be positive")
+
+
+def _median_footprint_m(cam: CameraModel, R: FloatArray, h: float, cfg: VisionConfig) -> float:
+    """Median ``sqrt(ground area)`` of a camera pixel inside the horizon cut (m)."""
+    _, rays = grid_rays(cam, 16)
+    down = rays @ (R @ cam.body_R_cam)[2]
+    ok = down >= cut_sine(h, cfg.max_slant_range_m, cfg.min_depression_deg)
+    if not ok.any():
+        return h / cam.fx
+    return float(np.median((h / down[ok]) / (cam.fx * rays[ok, 2] * np.sqrt(down[ok]))))
+
+
+def _min_spread_m(ne: FloatArray) -> float:
+    """Standard deviation of points along their least spread direction (m)."""
+    if len(ne) < 3:
+        return 0.0
+    return float(math.sqrt(max(float(np.linalg.eigvalsh(np.cov(ne.T))[0]), 0.0)))
+
+
+def result_as_dict(result: VisionFix | NoFix, geo_map: GeoMap) -> dict[str, Any]:
+    """Everything ``fbnav locate --json`` prints, as plain data (covariance order stated)."""
+    q, is_fix = result.quality, isinstance(result, VisionFix)
+    out: dict[str, Any] = {
+        "status": "fix" if is_fix else "no_fix",
+        "reason": None if isinstance(result, VisionFix) else str(result.reason),
+        "detail": "" if isinstance(result, VisionFix) else result.detail,
+        "inliers": q.inliers, "matches": q.matches, "inlier_ratio": q.inlier_ratio,
+        "reprojection_rms_px": None if math.isnan(q.reprojection_rms_px) else q.reprojection_rms_px,
+        "valid_overlap": q.valid_overlap, "time_ms": q.time_ms, "matcher": q.matcher,
+        "t_s": result.t_s,
+    }
+    if isinstance(result, VisionFix):
+        lat, lon = (float(v) for v in geo_map.latlon_from_ne(np.array([result.north_m,
+                                                                         result.east_m])))
+        out.update({
+            "lat_deg": lat, "lon_deg": lon, "north_m": result.north_m, "east_m": result.east_m,
+            "yaw_deg": None if result.yaw_rad is None else math.degrees(result.yaw_rad),
+            "covariance": result.covariance.tolist(),
+            "covariance_order": ("north_m, east_m, yaw_rad (m^2, m*rad, rad^2)"
+                                 if result.yaw_rad is not None else "north_m, east_m (m^2)"),
+            "eph_m": result.eph_m,
+        })
+    return out
