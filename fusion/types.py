@@ -175,6 +175,37 @@ class GpsSample:
         return self.fix_type >= 3 and not (self.lat_deg == 0.0 and self.lon_deg == 0.0)
 
 
+@dataclass(frozen=True, slots=True)
+class GlobalPositionSample:
+    """GLOBAL_POSITION_INT: the autopilot's own fused position estimate (not a measurement).
+
+    ``alt_amsl_m`` is AMSL, ``relative_alt_m`` above home; velocities NED in m/s; ``heading_deg``
+    in [0, 360) or ``None`` for MAVLink's 65535 "unknown".
+    """
+
+    t_s: float
+    lat_deg: float
+    lon_deg: float
+    alt_amsl_m: float
+    relative_alt_m: float
+    vel_n_mps: float
+    vel_e_mps: float
+    vel_d_mps: float
+    heading_deg: float | None = None
+
+    def __post_init__(self) -> None:
+        _check_finite(
+            "global position sample", t_s=self.t_s, lat_deg=self.lat_deg, lon_deg=self.lon_deg,
+            alt_amsl_m=self.alt_amsl_m, relative_alt_m=self.relative_alt_m,
+            vel_n_mps=self.vel_n_mps, vel_e_mps=self.vel_e_mps, vel_d_mps=self.vel_d_mps,
+            heading_deg=self.heading_deg,
+        )
+        if not (-90.0 <= self.lat_deg <= 90.0 and -180.0 <= self.lon_deg <= 180.0):
+            raise InvalidSampleError(
+                f"global position sample: lat/lon ({self.lat_deg}, {self.lon_deg}) outside the globe"
+            )
+
+
 @dataclass(frozen=True, slots=True, eq=False)
 class CameraFrame:
     """One camera image with its capture time on the autopilot time base.

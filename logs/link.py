@@ -66,6 +66,7 @@ from fusion.types import (
     AirDataSample,
     AttitudeSample,
     CameraFrame,
+    GlobalPositionSample,
     GpsSample,
     NavSolution,
     NoFix,
@@ -73,7 +74,6 @@ from fusion.types import (
     VisionFix,
 )
 from logs import mavlink_link as ml
-from logs.tlog_reader import GlobalPositionSample
 
 MAX_PROPAGATION_S = 1.0
 """Longest extrapolation beyond the navigator's newest sample that may still be sent (s)."""

@@ -43,8 +43,7 @@ from pymavlink.dialects.v20 import ardupilotmega as mavlink
 
 from fusion.errors import InputError, InvalidSampleError
 from fusion.rotations import nav_R_body_from_euler
-from fusion.types import AirDataSample, AttitudeSample, GpsSample
-from logs.tlog_reader import GlobalPositionSample
+from fusion.types import AirDataSample, AttitudeSample, GlobalPositionSample, GpsSample
 
 FBNAV_COMPONENT_ID = mavlink.MAV_COMP_ID_VISUAL_INERTIAL_ODOMETRY
 """fbnav's MAVLink component id (197); its system id is the autopilot's once known (default 1)."""

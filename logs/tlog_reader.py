@@ -61,7 +61,7 @@ from typing import Any
 import numpy as np
 
 from fusion.errors import InputError, InvalidSampleError, MissingStreamError
-from fusion.types import AirDataSample, AttitudeSample, GpsSample
+from fusion.types import AirDataSample, AttitudeSample, GlobalPositionSample, GpsSample
 
 ATTITUDE = "ATTITUDE"
 VFR_HUD = "VFR_HUD"
@@ -77,34 +77,6 @@ _UNIX_USEC_THRESHOLD = 1e15
 _REBOOT_STEP_S = 1.0
 _SEGMENT_MARGIN_S = 2.0
 _UNIX_AGREE_S = 0.5
-
-
-@dataclass(frozen=True, slots=True)
-class GlobalPositionSample:
-    """GLOBAL_POSITION_INT: the autopilot's fused position (its EKF), on boot time.
-
-    ``alt_amsl_m`` is AMSL, ``relative_alt_m`` above home; velocities NED in m/s; ``heading_deg``
-    is ``None`` for the 65535 "unknown" sentinel.
-    """
-
-    t_s: float
-    lat_deg: float
-    lon_deg: float
-    alt_amsl_m: float
-    relative_alt_m: float
-    vel_n_mps: float
-    vel_e_mps: float
-    vel_d_mps: float
-    heading_deg: float | None = None
-
-    def __post_init__(self) -> None:
-        for name in ("t_s", "lat_deg", "lon_deg", "alt_amsl_m", "relative_alt_m",
-                     "vel_n_mps", "vel_e_mps", "vel_d_mps"):
-            if not math.isfinite(value := getattr(self, name)):
-                raise InvalidSampleError(f"global position sample: {name} is {value}")
-        if not (-90.0 <= self.lat_deg <= 90.0 and -180.0 <= self.lon_deg <= 180.0):
-            raise InvalidSampleError(f"global position sample: lat/lon ({self.lat_deg}, "
-                                     f"{self.lon_deg}) outside the globe")
 
 
 @dataclass(frozen=True, slots=True)

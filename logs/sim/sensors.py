@@ -39,10 +39,10 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
-from fusion.errors import ConfigError, InputError, InvalidSampleError
+from fusion.errors import ConfigError, InputError
 from fusion.geodesy import LocalTangentPlane
 from fusion.kinematics import air_velocity_ned, eas_from_tas, tas_from_eas
-from fusion.types import AirDataSample, AttitudeSample, GpsSample
+from fusion.types import AirDataSample, AttitudeSample, GlobalPositionSample, GpsSample
 
 FloatArray = NDArray[np.float64]
 
@@ -156,36 +156,6 @@ _TRAJ_FIELDS = ("t_s", "north_m", "east_m", "alt_amsl_m", "height_agl_m", "roll_
 
 
 @dataclass(frozen=True, slots=True)
-class GlobalPosition:
-    """GLOBAL_POSITION_INT: the autopilot's fused estimate (not a measurement).
-
-    ``alt_amsl_m`` is the baro-based AMSL altitude, ``relative_alt_m`` the height above home;
-    velocity NED in m/s; ``heading_deg`` the AHRS yaw (``hdg``) in [0, 360) degrees (``None`` =
-    unknown). Field names match ``logs.tlog_reader.GlobalPositionSample``.
-    """
-
-    t_s: float
-    lat_deg: float
-    lon_deg: float
-    alt_amsl_m: float
-    relative_alt_m: float
-    vel_n_mps: float
-    vel_e_mps: float
-    vel_d_mps: float
-    heading_deg: float | None = None
-
-    def __post_init__(self) -> None:
-        for name in ("t_s", "lat_deg", "lon_deg", "alt_amsl_m", "relative_alt_m", "vel_n_mps",
-                     "vel_e_mps", "vel_d_mps", "heading_deg"):
-            value = getattr(self, name)
-            if value is not None and not math.isfinite(value):
-                raise InvalidSampleError(f"global position: {name} is {value} (must be finite)")
-        if not (-90.0 <= self.lat_deg <= 90.0 and -180.0 <= self.lon_deg <= 180.0):
-            raise InvalidSampleError(
-                f"global position: lat/lon ({self.lat_deg}, {self.lon_deg}) outside the globe")
-
-
-@dataclass(frozen=True, slots=True)
 class GpsRawInt:
     """GPS_RAW_INT wire fields as encoded: µs (boot time), 1e-7 deg, mm, cm/s, cdeg.
 
@@ -273,7 +243,7 @@ class SimulatedSensors:
     gps: tuple[GpsSample, ...]
     gps_raw: tuple[GpsRawInt, ...]
     gps_rx_s: FloatArray
-    global_position: tuple[GlobalPosition, ...]
+    global_position: tuple[GlobalPositionSample, ...]
     global_position_rx_s: FloatArray
     system_time_t_s: FloatArray
     system_time_rx_s: FloatArray
@@ -475,7 +445,7 @@ def simulate_sensors(
             _ints(-(truth.at("climb", t_gpi) + drift_mps) * 100.0),
             _ints(_cdeg(np.interp(t_gpi, t_att, yaw_ahrs)))]
     global_position = tuple(
-        GlobalPosition(t, la / 1e7, lo / 1e7, al / 1e3, re / 1e3, vn / 100, ve / 100, vd / 100,
+        GlobalPositionSample(t, la / 1e7, lo / 1e7, al / 1e3, re / 1e3, vn / 100, ve / 100, vd / 100,
                        h / 100)
         for t, la, lo, al, re, vn, ve, vd, h in zip(t_gpi.tolist(), *cols, strict=True))
 
