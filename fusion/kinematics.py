@@ -93,3 +93,14 @@ def dead_reckon(
     north = np.concatenate([[0.0], np.cumsum(0.5 * (vn[1:] + vn[:-1]) * dt)]) + north0_m
     east = np.concatenate([[0.0], np.cumsum(0.5 * (ve[1:] + ve[:-1]) * dt)]) + east0_m
     return north, east
+
+
+def wind_ne_from_mavlink(direction_from_deg: float, speed_mps: float) -> tuple[float, float]:
+    """Air-mass velocity (N, E) in m/s from MAVLink's WIND message (direction it comes *from*).
+
+    ``WIND.direction`` is the compass direction the wind blows from (degrees) and ``WIND.speed``
+    its speed; fbnav's wind is the velocity the air mass moves with (towards), so the vector is
+    reversed: ``(-speed cos(dir), -speed sin(dir))``.
+    """
+    d = np.deg2rad(direction_from_deg)
+    return float(-speed_mps * np.cos(d)), float(-speed_mps * np.sin(d))

@@ -171,3 +171,11 @@ def test_error_slope() -> None:
     t = np.arange(0.0, 100.0, 0.2)
     assert error_slope_mps(t, 2.0 + 0.05 * t) == pytest.approx(0.05)
     assert error_slope_mps(t[:1], t[:1]) == 0.0
+
+
+def test_mavlink_wind_direction_from_becomes_air_mass_velocity() -> None:
+    from fusion.kinematics import wind_ne_from_mavlink
+
+    # a westerly (coming from the west, 270 deg) blows towards the east
+    assert wind_ne_from_mavlink(270.0, 5.0) == pytest.approx((0.0, 5.0), abs=1e-12)
+    assert wind_ne_from_mavlink(0.0, 3.0) == pytest.approx((-3.0, 0.0), abs=1e-12)
