@@ -48,6 +48,27 @@ def inverse_if_pd(S: FloatArray) -> FloatArray | None:
     return np.asarray(np.linalg.inv(S), dtype=np.float64)
 
 
+def inverse_sym3(
+    s00: float, s01: float, s02: float, s11: float, s12: float, s22: float
+) -> tuple[float, float, float, float, float, float] | None:
+    """Upper triangle ``(00, 01, 02, 11, 12, 22)`` of ``S⁻¹`` for the symmetric 3×3 ``S`` given by
+    its upper triangle, or ``None`` unless ``S`` is finite and positive definite.
+
+    Positive definiteness by Sylvester's criterion (all leading principal minors > 0), the
+    inverse as adjugate / determinant (closed form, no numpy calls; for the EKF's fast path).
+    """
+    c00 = s11 * s22 - s12 * s12
+    c01 = s02 * s12 - s01 * s22
+    c02 = s01 * s12 - s02 * s11
+    minor2 = s00 * s11 - s01 * s01
+    det = s00 * c00 + s01 * c01 + s02 * c02
+    if not (s00 > 0.0 and minor2 > 0.0 and det > 0.0 and math.isfinite(det)):
+        return None
+    c11 = s00 * s22 - s02 * s02
+    c12 = s01 * s02 - s00 * s12
+    return c00 / det, c01 / det, c02 / det, c11 / det, c12 / det, minor2 / det
+
+
 def gate_test_ratio(innovation: FloatArray, S_inv: FloatArray | None, gate_sigma: float) -> float:
     """``d² / gate²`` (``inf`` when ``S_inv`` is ``None``: a non-PD innovation covariance)."""
     if S_inv is None:

@@ -8,7 +8,10 @@ measurement's own order and units) and three methods over the EKF state ``x`` (o
 - ``jacobian(x, u)``   ``H = dh/dx`` (m×6),
 - ``residual(z, hx)``  ``z − hx`` with angle components wrapped to [−π, π).
 
-:func:`linearise` returns the four as one tuple. Sources:
+:func:`linearise` returns the four as one tuple. ``fast_path`` (a class attribute) names the closed-form
+kernel :meth:`fusion.ekf.Ekf.update` may use instead of the general matrix path: ``"position"``
+(``H = [I₂ 0]``) and ``"pose"`` (``H`` rows ``e_north, e_east, −e_bias``, wrapped yaw residual); a
+model that declares one promises exactly that ``h``, ``H`` and ``residual``. Sources:
 
 ===================  ================================  =====================================
  source               z                                 R
@@ -34,6 +37,7 @@ first-order Gauss–Markov error average like independent ones (≈ 2τ/Δt for 
 from __future__ import annotations
 
 import math
+import struct
 from dataclasses import dataclass
 from typing import ClassVar, Protocol
 
@@ -61,6 +65,14 @@ SOURCE_GPS_RESET = "gps_reset"
 def _frozen(a: FloatArray) -> FloatArray:
     a.setflags(write=False)
     return a
+
+
+_PACK_PAIR = struct.Struct("2d").pack
+
+
+def _frozen_pair(a: float, b: float) -> FloatArray:
+    """The read-only float64 vector ``(a, b)`` (one numpy call: a view of packed bytes)."""
+    return np.frombuffer(_PACK_PAIR(a, b))
 
 
 _H_POSITION = _frozen(np.eye(2, STATE_DIM))
@@ -98,6 +110,7 @@ class PositionMeasurement:
     z: FloatArray
     R: FloatArray
     position_only: ClassVar[bool] = True
+    fast_path: ClassVar[str] = "position"
 
     def h(self, x: FloatArray, u: ProcessInputs | None) -> FloatArray:
         return x[:2].copy()
@@ -121,6 +134,7 @@ class PoseMeasurement:
     z: FloatArray
     R: FloatArray
     ahrs_yaw_rad: float
+    fast_path: ClassVar[str] = "pose"
 
     def h(self, x: FloatArray, u: ProcessInputs | None) -> FloatArray:
         return np.array([x[0], x[1], wrap_pi(self.ahrs_yaw_rad - x[IX_BIAS])])
@@ -220,8 +234,8 @@ def vision_fix_measurement(
     yaw variance of ``R`` because ``h`` is computed from it.
     """
     if fix.yaw_rad is None:
-        z = np.array([fix.north_m, fix.east_m])
-        return PositionMeasurement(fix.t_s, SOURCE_VISION, _frozen(z), fix.covariance)
+        z = _frozen_pair(fix.north_m, fix.east_m)
+        return PositionMeasurement(fix.t_s, SOURCE_VISION, z, fix.covariance)
     if not (math.isfinite(ahrs_yaw_rad) and math.isfinite(ahrs_yaw_var_rad2)):
         raise InputError(f"vision fix at t={fix.t_s}: AHRS yaw {ahrs_yaw_rad} is not finite")
     if ahrs_yaw_var_rad2 < 0.0:
