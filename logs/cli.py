@@ -16,7 +16,10 @@ from collections.abc import Sequence
 from fusion.errors import FbnavError
 
 # Subcommand modules under logs.commands, in the order ``fbnav --help`` lists them.
-COMMANDS = ("demo", "simulate", "locate", "replay", "evaluate", "recover", "link", "scenario", "map_cmd", "bench", "config_cmd")
+COMMANDS = (
+    "demo", "simulate", "locate", "replay", "evaluate", "recover", "link", "scenario", "map_cmd",
+    "bench", "config_cmd",
+)
 
 
 def build_parser() -> argparse.ArgumentParser:

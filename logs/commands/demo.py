@@ -36,6 +36,7 @@ from logs.sim.simulate import (
 from vision.render import render_reference_view
 from vision.simcam import CameraSource
 
+
 def add_parser(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
     p = sub.add_parser("demo", help="simulate and run the pipeline on the built-in map (main job)")
     add_scenario_arguments(p)
@@ -100,13 +101,13 @@ def run(args: argparse.Namespace) -> int:
     out = write_scenario(plan, args.out, progress=not args.quiet, source=source)
     picture = comparison_picture(plan, plan.frame_t_s.size // 3, out / "frame_vs_reference.png",
                                  source)
-    del source
+    del source  # the camera texture is large; free it before the replay
     config = load_config_file(args.config)
     print("fbnav demo: replaying closed loop (vision + EKF), GPS denied from "
           f"{spec.gps_denied_from_s:g} s")
     run_mcap = out / "run.mcap"
-    result = replay(ReplayInputs.scenario(out, spec.map, spec.video_clock_offset_s), config, run_mcap,
-                    geo_map=plan.geo_map, progress=not args.quiet)
+    replay(ReplayInputs.scenario(out, spec.map, spec.video_clock_offset_s), config, run_mcap,
+           geo_map=plan.geo_map, progress=not args.quiet)
     figures = evaluate(run_mcap, out / "truth.csv")
     (out / "evaluation.json").write_text(json.dumps(figures, indent=2) + "\n", encoding="utf-8")
     png = plot(run_mcap, out / "truth.csv", out / "evaluation.png", geo_map=plan.geo_map)
@@ -119,6 +120,5 @@ def run(args: argparse.Namespace) -> int:
     print(f"  picture: {picture}")
     print(f"  recording: {run_mcap} (open it in Foxglove); evaluation: {out / 'evaluation.json'}, {png}")
     print(headline(figures))
-    del result
     print(f"  done in {time.perf_counter() - started:.1f} s")
     return 0
