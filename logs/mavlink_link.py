@@ -44,6 +44,7 @@ from pymavlink.dialects.v20 import ardupilotmega as mavlink
 from fusion.errors import InputError, InvalidSampleError
 from fusion.rotations import nav_R_body_from_euler
 from fusion.types import AirDataSample, AttitudeSample, GlobalPositionSample, GpsSample
+from logs.mavlink_fields import gps_sample_from_gps_raw_int
 
 FBNAV_COMPONENT_ID = mavlink.MAV_COMP_ID_VISUAL_INERTIAL_ODOMETRY
 """fbnav's MAVLink component id (197); its system id is the autopilot's once known (default 1)."""
@@ -437,17 +438,7 @@ class TelemetryDecoder:
     def _gps(self, m: Any) -> GpsSample:
         if not 0 <= m.fix_type <= 8:
             raise ValueError(f"fix_type {m.fix_type} is not a GPS_FIX_TYPE")
-        vel_n = vel_e = None
-        if m.fix_type >= 2 and m.vel != 65535 and m.cog != 65535:
-            cog = math.radians(m.cog / 100.0)
-            vel_n, vel_e = m.vel / 100.0 * math.cos(cog), m.vel / 100.0 * math.sin(cog)
-        h_acc = getattr(m, "h_acc", 0)
-        return GpsSample(
-            self._gps_time(int(m.time_usec)), m.lat * 1e-7, m.lon * 1e-7, m.alt / 1000.0, int(m.fix_type),
-            h_acc_m=h_acc / 1000.0 if h_acc else None,
-            hdop=m.eph / 100.0 if m.eph not in (0, 65535) else None,
-            vel_n_mps=vel_n, vel_e_mps=vel_e,
-            satellites_visible=None if m.satellites_visible == 255 else int(m.satellites_visible))
+        return gps_sample_from_gps_raw_int(m, self._gps_time(int(m.time_usec)))
 
     def stats(self, connection: MavlinkConnection | None = None) -> LinkStats:
         c = self.c

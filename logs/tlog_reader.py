@@ -62,6 +62,7 @@ import numpy as np
 
 from fusion.errors import InputError, InvalidSampleError, MissingStreamError
 from fusion.types import AirDataSample, AttitudeSample, GlobalPositionSample, GpsSample
+from logs.mavlink_fields import gps_sample_from_gps_raw_int
 
 ATTITUDE = "ATTITUDE"
 VFR_HUD = "VFR_HUD"
@@ -387,18 +388,7 @@ def _air_data(m: Any, t_s: float) -> AirDataSample:
 def _gps(m: Any, t_s: float) -> GpsSample:
     if m.lat == 0 and m.lon == 0:
         raise _SkipError("lat/lon unknown (0, 0)")
-    h_acc = getattr(m, "h_acc", 0)
-    vel_n = vel_e = None
-    if m.vel != 65535 and m.cog != 65535:
-        cog = math.radians(m.cog / 100.0)
-        vel_n, vel_e = m.vel / 100.0 * math.cos(cog), m.vel / 100.0 * math.sin(cog)
-    return GpsSample(
-        t_s, m.lat * 1e-7, m.lon * 1e-7, m.alt / 1000.0, int(m.fix_type),
-        h_acc_m=h_acc / 1000.0 if h_acc else None,
-        hdop=m.eph / 100.0 if m.eph not in (0, 65535) else None,
-        vel_n_mps=vel_n, vel_e_mps=vel_e,
-        satellites_visible=None if m.satellites_visible == 255 else int(m.satellites_visible),
-    )
+    return gps_sample_from_gps_raw_int(m, t_s)
 
 
 def _global_position(m: Any) -> GlobalPositionSample:

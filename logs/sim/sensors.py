@@ -43,6 +43,7 @@ from fusion.errors import ConfigError, InputError
 from fusion.geodesy import LocalTangentPlane
 from fusion.kinematics import air_velocity_ned, eas_from_tas, tas_from_eas
 from fusion.types import AirDataSample, AttitudeSample, GlobalPositionSample, GpsSample
+from logs.mavlink_fields import gps_sample_from_gps_raw_int
 
 FloatArray = NDArray[np.float64]
 
@@ -179,19 +180,8 @@ class GpsRawInt:
 
 
 def gps_sample_from_raw(raw: GpsRawInt) -> GpsSample:
-    """The :class:`GpsSample` of GPS_RAW_INT fields (velocity N/E from ``vel`` along ``cog``,
-    ``None`` below a 2D fix or when unknown)."""
-    has_vel = raw.fix_type >= 2 and raw.vel != UINT16_UNKNOWN and raw.cog != UINT16_UNKNOWN
-    speed, course = raw.vel / 100.0, math.radians(raw.cog / 100.0)
-    return GpsSample(
-        t_s=raw.time_usec / _US, lat_deg=raw.lat / 1e7, lon_deg=raw.lon / 1e7,
-        alt_amsl_m=raw.alt / 1000.0, fix_type=raw.fix_type,
-        h_acc_m=raw.h_acc / 1000.0 if raw.h_acc > 0 else None,
-        hdop=raw.eph / 100.0 if 0 < raw.eph < UINT16_UNKNOWN else None,
-        vel_n_mps=speed * math.cos(course) if has_vel else None,
-        vel_e_mps=speed * math.sin(course) if has_vel else None,
-        satellites_visible=raw.satellites_visible,
-    )
+    """The :class:`GpsSample` a reader decodes from these GPS_RAW_INT fields (boot-time stamp)."""
+    return gps_sample_from_gps_raw_int(raw, raw.time_usec / _US)
 
 
 def _frozen(a: Any) -> FloatArray:
