@@ -50,7 +50,6 @@ from logs.sim.trajectory import Trajectory, from_log, synthetic
 from logs.tlog_reader import read_tlog
 from logs.tlog_writer import write_tlog
 from vision.camera import CameraModel, load_camera
-from vision.footprint import footprint_valid_fraction
 from vision.maps import GeoMap, load_map
 from vision.simcam import CameraSource, SimulatedCamera, blur_from_motion
 
@@ -145,15 +144,9 @@ def plan_simulation(spec: ScenarioSpec) -> SimulationPlan:
     traj = placement.apply(traj)
     sensor_spec = sensor_spec_for(spec)
     sensors = simulate_sensors(traj, sensor_spec, sub_seed(spec.seed, "sensors"), geo_map.ltp)
-    t0 = float(traj.t_s[0])
-    frame_t = t0 + np.arange(0.0, traj.duration_s + 1e-9, 1.0 / spec.frame_rate_hz)
-    truth = traj.at(frame_t)
-    valid = np.array([
-        footprint_valid_fraction(geo_map, camera, truth.nav_R_body(i),
-                                 (float(truth.north_m[i]), float(truth.east_m[i])),
-                                 float(truth.height_agl_m[i]))
-        for i in range(frame_t.size)
-    ])
+    # placement already scored every frame's true footprint (footprint_valid_fraction, same cut)
+    frame_t = np.asarray(placement.frame_t_s, dtype=float)
+    valid = np.asarray(placement.per_frame_valid, dtype=float)
     return SimulationPlan(spec, geo_map, camera_map, camera, traj, placement, sensor_spec, sensors,
                           frame_t, valid)
 
