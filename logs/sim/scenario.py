@@ -80,6 +80,10 @@ class ScenarioSpec:
     airspeed_scale: float = _f(1.03, "airspeed scale error (reported = true EAS x scale)")
     video_clock_offset_s: float = _f(0.0, "camera clock minus autopilot clock (unknown to replay)")
     telemetry_latency_s: float = _f(0.05, "mean radio latency on telemetry receive stamps")
+    mount_tilt_error_deg: float = _f(0.0, "true camera tilt minus camera.toml's (unknown to replay)")
+    mount_roll_error_deg: float = _f(0.0, "true camera mount roll minus camera.toml's")
+    mount_yaw_error_deg: float = _f(0.0, "true camera mount yaw minus camera.toml's")
+    focal_scale_error: float = _f(1.0, "true focal length / camera.toml's focal length")
 
     def __post_init__(self) -> None:
         if self.appearance not in APPEARANCE_LEVELS:
@@ -98,6 +102,10 @@ class ScenarioSpec:
             "airspeed_scale": 0.5 < self.airspeed_scale < 1.5, "seed": self.seed >= 0,
             "gust_sigma_mps": self.gust_sigma_mps >= 0, "gps_denied_from_s": self.gps_denied_from_s >= 0,
             "telemetry_latency_s": self.telemetry_latency_s >= 0,
+            "mount_tilt_error_deg": abs(self.mount_tilt_error_deg) <= 20,
+            "mount_roll_error_deg": abs(self.mount_roll_error_deg) <= 20,
+            "mount_yaw_error_deg": abs(self.mount_yaw_error_deg) <= 20,
+            "focal_scale_error": 0.8 <= self.focal_scale_error <= 1.25,
         }
         for key, ok in checks.items():
             value = getattr(self, key)

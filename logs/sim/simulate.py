@@ -23,6 +23,7 @@ name (:func:`sub_seed`), so changing one noise level never changes another stage
 from __future__ import annotations
 
 import csv
+import dataclasses
 import hashlib
 import json
 import math
@@ -76,13 +77,14 @@ class SimulationPlan:
     spec: ScenarioSpec
     geo_map: GeoMap
     camera_map: GeoMap | None
-    camera: CameraModel
+    camera: CameraModel  # what camera.toml says (nominal mount)
     trajectory: Trajectory
     placement: Placement
     sensor_spec: SensorSpec
     sensors: SimulatedSensors
     frame_t_s: NDArray[np.float64]
     frame_valid: NDArray[np.float64]
+    true_camera: CameraModel  # the camera that takes the pictures (mount/focal errors applied)
 
     @property
     def usable_fraction(self) -> float:
@@ -148,7 +150,22 @@ def plan_simulation(spec: ScenarioSpec) -> SimulationPlan:
     frame_t = np.asarray(placement.frame_t_s, dtype=float)
     valid = np.asarray(placement.per_frame_valid, dtype=float)
     return SimulationPlan(spec, geo_map, camera_map, camera, traj, placement, sensor_spec, sensors,
-                          frame_t, valid)
+                          frame_t, valid, true_camera_for(spec, camera))
+
+
+def true_camera_for(spec: ScenarioSpec, camera: CameraModel) -> CameraModel:
+    """The camera as actually mounted: ``camera`` with the scenario's mount and focal errors added.
+
+    ``camera.toml`` holds the nominal camera (what the user believes); frames are rendered with this
+    one, so a calibration can be tested against a known answer.
+    """
+    return dataclasses.replace(
+        camera,
+        tilt_down_deg=camera.tilt_down_deg + spec.mount_tilt_error_deg,
+        mount_roll_deg=camera.mount_roll_deg + spec.mount_roll_error_deg,
+        mount_yaw_deg=camera.mount_yaw_deg + spec.mount_yaw_error_deg,
+        fx=camera.fx * spec.focal_scale_error, fy=camera.fy * spec.focal_scale_error,
+    )
 
 
 def camera_source(plan: SimulationPlan) -> CameraSource:
@@ -172,7 +189,7 @@ def render_frames(
     cv2.setNumThreads(1)
     cv2.setRNGSeed(sub_seed(plan.spec.seed, "cv2") & 0x7FFFFFFF)
     source = source or camera_source(plan)
-    simcam = SimulatedCamera(plan.camera, source)
+    simcam = SimulatedCamera(plan.true_camera, source)
     traj = plan.trajectory
     exposure = EXPOSURE_S[plan.spec.appearance]
     dt = 1.0 / traj.rate_hz
@@ -188,7 +205,7 @@ def render_frames(
                    -(s.height_agl_m[1] - s.height_agl_m[0]) / dt]
             R1 = nav_R_body_from_euler(float(s.roll_rad[1]), float(s.pitch_rad[1]), float(s.yaw_rad[1]))
             rates = _body_rates(R, R1, dt)
-            blur_px, blur_angle = blur_from_motion(plan.camera, R, h, vel, rates, exposure)
+            blur_px, blur_angle = blur_from_motion(plan.true_camera, R, h, vel, rates, exposure)
         rng = np.random.default_rng(np.random.SeedSequence([sub_seed(plan.spec.seed, "frames"), k]))
         image, valid = simcam.render(R, pos, h, rng, blur_px=blur_px, blur_angle_rad=blur_angle)
         yield k, t, image, valid
