@@ -48,13 +48,14 @@ from __future__ import annotations
 
 import enum
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import numpy as np
 
 from fusion.config import FbnavConfig, GpsConfig, LinkConfig, SensorConfig
 from fusion.errors import InputError
 from fusion.geodesy import LocalTangentPlane
+from fusion.localizer import LocalizerPrior
 from fusion.models import gps_horizontal_sigma_m
 from fusion.types import FloatArray, GpsSample, NavSolution, horizontal_sigma_m
 
@@ -302,6 +303,25 @@ def propagate(sol: NavSolution, t_s: float, velocity_var_m2ps2: float, t_last_fi
         east_m=sol.east_m + sol.vel_e_mps * dt, covariance_ne=cov, vel_n_mps=sol.vel_n_mps,
         vel_e_mps=sol.vel_e_mps, velocity_var_m2ps2=velocity_var_m2ps2, t_last_fix_s=t_last_fix_s,
         propagated_s=dt)
+
+
+def prior_covering_shadow(prior: LocalizerPrior, main: NavSolution | None,
+                          shadow: NavSolution | None) -> LocalizerPrior:
+    """The localiser's prior (from the main, GPS-fed filter) widened to also cover the GPS-free
+    shadow: covariance ``P + d dᵀ`` with ``d`` = shadow − main (m, NED, at their newest time).
+
+    A spoofer walking GPS off drags the main filter and with it the search region; the fixes the
+    shadow needs to see the walk-off would then be searched for in the wrong place. Widening along
+    the disagreement keeps the truth (which the shadow follows) inside the search region; when the
+    two agree (healthy GPS, or GPS lost) ``d`` is small and the prior is nearly unchanged.
+    """
+    if main is None or shadow is None:
+        return prior
+    d = np.array([shadow.north_m - main.north_m, shadow.east_m - main.east_m])
+    if not np.all(np.isfinite(d)):
+        return prior
+    cov = np.asarray(prior.covariance_ne, dtype=float) + np.outer(d, d)
+    return replace(prior, covariance_ne=cov)
 
 
 def consistent_hdop(eph_m: float, uere_m: float) -> float:

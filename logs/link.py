@@ -2,16 +2,15 @@
 
 :class:`Link` drives a :class:`fusion.navigator.Navigator` (with its GPS-free shadow) sample by
 sample on the autopilot's boot time (:mod:`logs.mavlink_link`), localises camera frames in a worker
-thread, decides with :mod:`fusion.link_logic` and sends, per ``config.link.profile``:
+thread (:mod:`logs.link_frames`), decides with :mod:`fusion.link_logic`, sends the profile's
+messages (:mod:`logs.link_output`) and records when asked (:mod:`logs.link_record`):
 
 - ``ardupilot-gps``: GPS_INPUT (second GPS) at ``max(rate_hz, 5)`` Hz while the gate is active;
   ``fix_type 0`` once when it closes, then nothing.
-- ``ardupilot-extnav``: ODOMETRY (frame ``LOCAL_FRD`` as ArduPilot requires, positions in the NED
-  frame of the autopilot's GPS_GLOBAL_ORIGIN) at ``rate_hz`` whenever the estimate is usable, and
+- ``ardupilot-extnav``: ODOMETRY at ``rate_hz`` whenever the estimate is usable, and
   ``MAV_CMD_SET_EKF_SOURCE_SET`` 2 when the gate opens, 1 when it closes (retried every second,
   three times, until COMMAND_ACK). That command is the only one fbnav ever sends.
-- ``px4``: ODOMETRY (``LOCAL_NED`` of GPS_GLOBAL_ORIGIN) at ``max(rate_hz, 10)`` Hz while the gate
-  is active, ``quality`` from eph, ``reset_counter`` bumped on every jump; one message with
+- ``px4``: ODOMETRY at ``max(rate_hz, 10)`` Hz while the gate is active; one message with
   ``quality -1`` when it closes.
 
 Every profile: outputs are propagated from the navigator's newest sample to the send time with the
@@ -22,7 +21,8 @@ from a navigator whose newest sample is more than :data:`MAX_PROPAGATION_S` old 
 
 Threads: the main loop owns the navigator; the frame worker takes a frame from the camera, reads
 the search prior under the navigator lock, localises outside it and hands the result back; the
-main loop fuses it (:class:`_Precomputed` answers the navigator's localiser call).
+main loop fuses it (:class:`logs.link_frames.PrecomputedLocalizer` answers the navigator's
+localiser call).
 """
 
 from __future__ import annotations
@@ -32,7 +32,7 @@ import queue
 import threading
 from collections.abc import Callable
 from dataclasses import dataclass, field, replace
-from typing import Any, Protocol
+from typing import Any
 
 import numpy as np
 
@@ -50,18 +50,15 @@ from fusion.link_logic import (
     SpoofDetector,
     SpoofSettings,
     assess_gps,
-    consistent_hdop,
     gps_innovation,
-    gps_week_time,
     ground_velocity_variance,
-    odometry_quality,
+    prior_covering_shadow,
     propagate,
     status_text,
 )
-from fusion.localizer import Localizer, LocalizerPrior
+from fusion.localizer import Localizer
 from fusion.models import gps_horizontal_sigma_m
 from fusion.navigator import Navigator
-from fusion.rotations import wrap_pi
 from fusion.types import (
     AirDataSample,
     AttitudeSample,
@@ -70,18 +67,19 @@ from fusion.types import (
     GpsSample,
     NavSolution,
     NoFix,
-    NoFixReason,
     VisionFix,
 )
 from logs import mavlink_link as ml
+from logs.link_frames import MAX_FRAME_AGE_S, FrameFeeder, PrecomputedLocalizer
+from logs.link_output import OdometryPose, ProfileEncoder
+
+__all__ = ["MAX_FRAME_AGE_S", "FrameFeeder", "Link", "LinkCounts"]
 
 MAX_PROPAGATION_S = 1.0
 """Longest extrapolation beyond the navigator's newest sample that may still be sent (s)."""
 SILENT_AFTER_S = 1.5
 """The autopilot is silent after this long without any of its messages (s, its time base)."""
 CAMERA_SILENT_S = 2.0
-MAX_FRAME_AGE_S = 1.0
-"""A frame source's frame older than this at release is dropped (the link started late)."""
 LINK_HISTORY_S = 5.0
 """Navigator state history: frames may be fused up to this long after capture."""
 FRESH_S = 2.0
@@ -94,35 +92,6 @@ SOURCE_SET_RETRY_S = 1.0
 SOURCE_SET_TRIES = 3
 _VISION_SOURCES = ("vision", "vision_reset")
 _FIX_SOURCES = (*_VISION_SOURCES, "gps", "gps_reset")
-
-
-# --------------------------------------------------------------------------------------------------
-# Camera frames
-# --------------------------------------------------------------------------------------------------
-
-
-class FrameFeeder(Protocol):
-    """Live frames: ``next_frame`` returns one when one is due, else ``None`` after a short wait."""
-
-    def next_frame(self, stop: threading.Event) -> CameraFrame | None: ...
-
-
-class _Precomputed:
-    """The navigator's localiser: hands back the result the worker computed for that frame."""
-
-    def __init__(self, name: str) -> None:
-        self.name = name
-        self._frame: CameraFrame | None = None
-        self._result: VisionFix | NoFix | None = None
-
-    def set(self, frame: CameraFrame, result: VisionFix | NoFix) -> None:
-        self._frame, self._result = frame, result
-
-    def locate(self, frame: CameraFrame, prior: LocalizerPrior) -> VisionFix | NoFix:
-        if frame is self._frame and self._result is not None:
-            result, self._frame, self._result = self._result, None, None
-            return result
-        return NoFix(frame.t_s, NoFixReason.UNREADABLE_FRAME, "frame was not localised")
 
 
 # --------------------------------------------------------------------------------------------------
@@ -160,7 +129,12 @@ class Link:
         self.decoder = ml.TelemetryDecoder(sysid, compid)
         self.clock = clock or ml.ScaledClock(1.0)
         self.boot = ml.BootClock()
-        self.localizer, self.frames, self.recorder, self.on_event = localizer, frames, recorder, on_event
+        self.localizer, self.frames, self.on_event = localizer, frames, on_event
+        self.recorder: Any = None
+        if recorder is not None:
+            from logs.link_record import LinkRecorder
+
+            self.recorder = LinkRecorder(recorder, config)
         self._spoof_settings = spoof
         self.counts = LinkCounts()
         self._lock = threading.Lock()
@@ -169,6 +143,7 @@ class Link:
         self._worker: threading.Thread | None = None
         self._last_frame_boot_s = -math.inf
         rate = config.link.rate_hz
+        self.encoder = ProfileEncoder(config, ltp, self.ground_m)
         self.rate_hz = {"ardupilot-gps": max(rate, 5.0), "px4": max(rate, 10.0)}.get(self.profile, rate)
         self._decision_period_s = min(DECISION_PERIOD_S, 0.5 / self.rate_hz)
         self._restart()
@@ -176,7 +151,7 @@ class Link:
     # -- state -----------------------------------------------------------------------------------
     def _restart(self) -> None:
         """Fresh navigator and decisions (start, or the autopilot rebooted)."""
-        self._pre = _Precomputed(self.localizer.name if self.localizer else "none")
+        self._pre = PrecomputedLocalizer(self.localizer.name if self.localizer else "none")
         with self._lock:
             self.nav = Navigator(self.cfg, self.ltp, self._pre if self.localizer else None, self.ground_m,
                                  shadow=True, history_s=LINK_HISTORY_S)
@@ -294,6 +269,8 @@ class Link:
                 self.boot.observe(item.t_s, local)
                 if item.unix_s is not None and self._gps_trusted(item.t_s):
                     self.time_ref = GpsTimeReference(item.unix_s, item.t_s)
+                    if self.recorder is not None:
+                        self.recorder.time_reference(self.time_ref, "SYSTEM_TIME while GPS was trusted")
             elif isinstance(item, ml.GlobalOrigin):
                 if self.origin is not None and self.origin != item:
                     self.reset_counter += 1
@@ -302,7 +279,7 @@ class Link:
                   and item.command == ml.mavlink.MAV_CMD_SET_EKF_SOURCE_SET):
                 self._source_set, self._set_next_s = self._set_wanted, math.inf
             if self.recorder is not None:
-                self._record_input(item)
+                self.recorder.sample(item, gps_used=not self.spoof.flagged)
 
     def _input_gap(self, t_s: float) -> None:
         """After a gap in the navigator's inputs it dead-reckoned on held inputs: trust nothing
@@ -369,6 +346,8 @@ class Link:
             with self._lock:
                 try:
                     prior = self.nav.search_prior(frame.t_s) if self.nav.initialised else None
+                    if prior is not None:
+                        prior = prior_covering_shadow(prior, self.nav.solution, self.nav.shadow_solution)
                 except FbnavError:
                     prior = None
             if prior is None:
@@ -443,10 +422,8 @@ class Link:
             why = "no telemetry"
         d = self.decision = self.supervisor.decide(t, health, self.spoof.flagged, fresh, main, shadow, why)
         if self.recorder is not None and t >= self._next_record_s:
-            from logs import mcap_io as ch
-
             self._next_record_s = t + 0.1
-            self.recorder.write_json(ch.NAV_SOLUTION, ch.solution_record(sol), sol.t_s)
+            self.recorder.solution(sol)
         for event in d.events:
             self._announce(event)
         estimate = shadow if d.source == "shadow" else main
@@ -494,68 +471,36 @@ class Link:
             return air.alt_amsl_m, None
         return None, None
 
-    def _gps_time(self, t: float) -> tuple[int, int, int]:
-        """(time_usec, week, week_ms): GPS time from the last valid GPS time + boot clock."""
-        if self.time_ref is None:
-            return round(t * 1e6), 0, 0
-        unix = self.time_ref.unix_at(t)
-        week, ms = gps_week_time(unix)
-        return round(unix * 1e6), week, ms
-
     def _send_position(self, t: float, est: SendableEstimate, source: str) -> None:
         self._schedule(t)
         alt, vd = self._altitude(t)
-        down = -((alt if alt is not None else self.ground_m) - self.ltp.h0_m)
-        lat, lon, _ = (float(v) for v in self.ltp.geodetic_from_ned(est.north_m, est.east_m, down))
-        eph = est.eph_m
-        record: dict[str, Any] = {"source": source, "eph_m": eph, "lat_deg": lat, "lon_deg": lon,
-                                  "north_m": est.north_m, "east_m": est.east_m,
-                                  "propagated_s": est.propagated_s}
+        enc, mav = self.encoder, self.conn.out
         if self.profile == "ardupilot-gps":
-            usec, week, week_ms = self._gps_time(t)
-            self.conn.send(ml.gps_input_message(
-                self.conn.out, time_usec=usec, time_week=week, time_week_ms=week_ms, fix_type=3,
-                lat_deg=lat, lon_deg=lon, alt_amsl_m=alt, hdop=consistent_hdop(eph, self.cfg.gps.uere_m),
-                vel_ned_mps=(est.vel_n_mps, est.vel_e_mps, vd), speed_accuracy_mps=est.speed_accuracy_mps,
-                horiz_accuracy_m=eph))
+            msg = enc.gps_input(mav, t, est, alt, vd, self.time_ref)
         else:
-            odo = self._odometry(t, est, lat, lon, alt if alt is not None else self.ground_m, vd, source)
-            if odo is None:
+            o, att = self.origin, self.latest_att
+            if o is None or att is None:
                 return
-            self.conn.send(odo)
+            sol = self.nav.shadow_solution if source == "shadow" else self.nav.solution
+            fs = self.nav.filter_state
+            bias_var = float(fs.covariance[4, 4]) if fs is not None and source == "main" else \
+                math.radians(self.cfg.filter.initial_heading_bias_sigma_deg) ** 2
+            pose = OdometryPose(att, sol.heading_bias_rad if sol is not None else 0.0, bias_var, o)
+            msg = enc.odometry(mav, t, est, alt, vd, pose, self.reset_counter)
+        self.conn.send(msg)
         self.counts.outputs += 1
-        self._record_output(t, "position", record)
-
-    def _odometry(self, t: float, est: SendableEstimate, lat: float, lon: float, alt: float,
-                  vd: float | None, source: str) -> Any:
-        o, att = self.origin, self.latest_att
-        if o is None or att is None:
-            return None
-        ned = LocalTangentPlane(o.lat_deg, o.lon_deg, o.alt_amsl_m).ned_from_geodetic(lat, lon, alt)
-        sol = self.nav.shadow_solution if source == "shadow" else self.nav.solution
-        s, fs = self.cfg.sensors, self.nav.filter_state
-        bias_var = float(fs.covariance[4, 4]) if fs is not None and source == "main" else \
-            math.radians(self.cfg.filter.initial_heading_bias_sigma_deg) ** 2
-        return ml.odometry_pose_message(
-            self.conn.out, t_s=t, frame_id=(ml.mavlink.MAV_FRAME_LOCAL_NED if self.profile == "px4"
-                                            else ml.mavlink.MAV_FRAME_LOCAL_FRD),
-            position_ned_m=(float(ned[0]), float(ned[1]), float(ned[2])), attitude=att,
-            yaw_rad=wrap_pi(att.yaw_rad - (sol.heading_bias_rad if sol is not None else 0.0)),
-            vel_ned_mps=(est.vel_n_mps, est.vel_e_mps, vd or 0.0), cov_ne=est.covariance_ne,
-            height_var=s.height_sigma_m**2, attitude_var=math.radians(s.attitude_sigma_deg) ** 2,
-            yaw_var=bias_var + math.radians(s.yaw_sigma_deg) ** 2, velocity_var=est.velocity_var_m2ps2,
-            reset_counter=self.reset_counter, quality=odometry_quality(est.eph_m, self.cfg.link.gate_m))
+        lat, lon = enc.geodetic(est, alt)
+        self._record_output(t, "position", {"source": source, "eph_m": est.eph_m, "lat_deg": lat,
+                                            "lon_deg": lon, "north_m": est.north_m,
+                                            "east_m": est.east_m, "propagated_s": est.propagated_s})
 
     def _send_stop(self, t: float) -> None:
         """What the profile sends once when it stops feeding the autopilot."""
         self._sending = False
-        if self.profile == "ardupilot-gps":
-            usec, week, week_ms = self._gps_time(t)
-            self.conn.send(ml.gps_input_no_fix(self.conn.out, time_usec=usec, time_week=week,
-                                               time_week_ms=week_ms))
-        elif self.profile == "px4" and self.origin is not None:
-            self.conn.send(ml.odometry_failed_message(self.conn.out, t, ml.mavlink.MAV_FRAME_LOCAL_NED,
-                                                      self.reset_counter))
+        msg = self.encoder.stop(self.conn.out, t, self.time_ref, self.origin is not None,
+                                self.reset_counter)
+        if msg is not None:
+            self.conn.send(msg)
         self._record_output(t, "stop", {})
 
     def _camera_check(self, t: float) -> None:
@@ -573,36 +518,10 @@ class Link:
         self.conn.send(ml.statustext_message(self.conn.out, int(event.severity), event.text))
         self.counts.statustexts += 1
         if self.recorder is not None:
-            self.recorder.write_json("/link/event", {"t_s": event.t_s, "kind": event.kind,
-                                                     "text": event.text, "severity": int(event.severity)},
-                                     max(event.t_s, 0.0), schema_name="fbnav.LinkEvent",
-                                     schema=_EVENT_SCHEMA)
+            self.recorder.event(event)
         if self.on_event is not None:
             self.on_event(event)
 
-    # -- recording -------------------------------------------------------------------------------
-    def _record_input(self, item: Any) -> None:
-        from logs import mcap_io as ch
-
-        topic = {AttitudeSample: ch.ATTITUDE, AirDataSample: ch.AIR_DATA, GpsSample: ch.GPS}.get(type(item))
-        if topic is not None and item.t_s >= 0.0:
-            extra = {"used": not self.spoof.flagged, "ignored": ""} if topic == ch.GPS else {}
-            self.recorder.write_json(topic, ch.sample_record(item, **extra), item.t_s)
-
     def _record_output(self, t: float, kind: str, record: dict[str, Any]) -> None:
         if self.recorder is not None:
-            self.recorder.write_json("/link/output", {"t_s": t, "kind": kind, "profile": self.profile,
-                                                      **record}, max(t, 0.0),
-                                     schema_name="fbnav.LinkOutput", schema=_OUTPUT_SCHEMA)
-
-
-def _json_schema(title: str, **types: str) -> dict[str, Any]:
-    return {"title": title, "type": "object", "properties": {k: {"type": v} for k, v in types.items()}}
-
-
-_EVENT_SCHEMA = _json_schema("fbnav.LinkEvent", t_s="number", kind="string", text="string",
-                             severity="integer")
-_OUTPUT_SCHEMA = _json_schema("fbnav.LinkOutput", t_s="number", kind="string", profile="string",
-                              source="string", eph_m="number", lat_deg="number", lon_deg="number",
-                              north_m="number", east_m="number", propagated_s="number",
-                              source_set="integer")
+            self.recorder.output(t, kind, record)

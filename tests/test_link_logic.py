@@ -24,9 +24,11 @@ from fusion.link_logic import (
     gps_innovation,
     gps_week_time,
     odometry_quality,
+    prior_covering_shadow,
     propagate,
     status_text,
 )
+from fusion.localizer import LocalizerPrior
 from fusion.types import GpsSample, NavMode, NavSolution
 
 LTP = LocalTangentPlane(60.45, 22.30, 35.0)
@@ -295,3 +297,20 @@ def test_hdop_quality_and_gps_time_conversions() -> None:
 def test_status_text_fits_a_statustext() -> None:
     text = status_text("vision nav stopped, " + "x" * 80)
     assert text.startswith("fbnav: ") and len(text) == 50
+
+
+def test_search_prior_widens_to_cover_a_shadow_the_main_filter_disagrees_with() -> None:
+    """GIVEN a GPS-tight main prior (sigma 1.5 m) and a GPS-free shadow 20 m east of it (a walk-off)
+    WHEN the prior is widened
+    THEN the shadow lies within 1 sigma along the disagreement, the other axis is unchanged and
+    the centre and attitude are the main prior's; with no disagreement nothing changes."""
+    prior = LocalizerPrior(12.0, 100.0, -50.0, np.eye(2) * 1.5**2, 0.1, 0.05, 1.2, 80.0)
+    main, shadow = solution(12.0, 100.0, -50.0, 1.5), solution(12.0, 100.0, -30.0, 2.0)
+    wide = prior_covering_shadow(prior, main, shadow)
+    d = np.array([0.0, 20.0])
+    assert float(d @ np.linalg.solve(wide.covariance_ne, d)) <= 1.0  # Mahalanobis distance <= 1
+    assert wide.covariance_ne[0, 0] == pytest.approx(1.5**2)
+    assert (wide.north_m, wide.east_m, wide.yaw_rad, wide.t_s) == (100.0, -50.0, 1.2, 12.0)
+    same = prior_covering_shadow(prior, main, solution(12.0, 100.0, -50.0, 2.0))
+    np.testing.assert_allclose(same.covariance_ne, prior.covariance_ne)
+    assert prior_covering_shadow(prior, main, None) is prior

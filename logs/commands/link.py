@@ -16,79 +16,15 @@ import threading
 from collections.abc import Callable
 from pathlib import Path
 
-import cv2
-import numpy as np
-
 from fusion.config import override
 from fusion.errors import InputError
 from fusion.link_logic import LinkEvent
-from fusion.types import CameraFrame
 from logs import mavlink_link as ml
 from logs.commands.config_cmd import load_config_file
-from logs.link import MAX_FRAME_AGE_S, FrameFeeder, Link
-from logs.video import FrameSource, UnreadableFrame
+from logs.link import Link
+from logs.link_frames import DeviceFrameFeeder, FrameFeeder, TimedFrameFeeder
 
-
-class TimedFrameFeeder:
-    """A video file or frame folder played as a live camera: each frame is released when the
-    autopilot clock reaches its capture time (``t_s``, already on the autopilot time base)."""
-
-    def __init__(self, source: FrameSource, boot_now: Callable[[], float | None], scale: float,
-                 rate_hz: float = 0.0) -> None:
-        self._frames = source.frames(rate_hz, include_unreadable=True)
-        self._boot_now, self._scale = boot_now, scale
-        self._pending: CameraFrame | None = None
-        self.ended = False
-        self.dropped_late = self.unreadable = 0
-
-    def next_frame(self, stop: threading.Event) -> CameraFrame | None:
-        if self._pending is None and not self.ended:
-            item = next(self._frames, None)
-            if item is None:
-                self.ended = True
-            elif isinstance(item, UnreadableFrame):
-                self.unreadable += 1
-                return None
-            else:
-                self._pending = item
-        now = self._boot_now()
-        if self._pending is None or now is None:
-            stop.wait(0.05)
-            return None
-        frame = self._pending
-        if frame.t_s < now - MAX_FRAME_AGE_S:
-            self._pending, self.dropped_late = None, self.dropped_late + 1
-            return None
-        if frame.t_s > now:
-            stop.wait(min((frame.t_s - now) / self._scale, 0.02))
-            return None
-        self._pending = None
-        return frame
-
-
-class DeviceFrameFeeder:
-    """A camera device (OpenCV index); capture time = autopilot time now − ``latency_s``."""
-
-    def __init__(self, index: int, boot_now: Callable[[], float | None], latency_s: float = 0.05) -> None:
-        self._cap = cv2.VideoCapture(index)
-        if not self._cap.isOpened():
-            raise InputError(f"--video {index}: camera device cannot be opened")
-        self._boot_now, self.latency_s = boot_now, latency_s
-        self._count = 0
-
-    def next_frame(self, stop: threading.Event) -> CameraFrame | None:
-        ok, image = self._cap.read()
-        now = self._boot_now()
-        if not ok or image is None or now is None:
-            stop.wait(0.05)
-            return None
-        self._count += 1
-        return CameraFrame(max(now - self.latency_s, 0.0), np.asarray(image, dtype=np.uint8),
-                           self._count - 1)
-
-    def close(self) -> None:
-        self._cap.release()
-
+__all__ = ["DeviceFrameFeeder", "TimedFrameFeeder", "add_parser", "run"]
 
 
 def add_parser(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
