@@ -549,3 +549,126 @@ def test_simulated_camera_agrees_with_reference_renderer_at_appearance_same() ->
     # two bilinear resamplings of a textured map differ by about a grey level; a 0.5 m pose error
     # (one map pixel here) already gives a median of 2.7 and a 90th percentile of 13
     assert max(diffs) < 1.5, diffs
+
+
+# --------------------------------------------------------------------------------------------------
+# Terrain (vision.terrain): rendering over a slope / hill
+# --------------------------------------------------------------------------------------------------
+
+
+def _dot_errors_3d(view, cam, R, pos, h, dots_ne, terrain) -> np.ndarray:
+    """Rendered dot centroid minus the projection of the dot's 3-D terrain point (pixels)."""
+
+    def project(ne):
+        p = terrain.ground_points_ned(ne) - np.array([pos[0], pos[1], -h])
+        return cam.pixel_from_cam_point(p @ (R @ cam.body_R_cam))
+
+    pred, ok = project(dots_ne)
+    d = 0.01
+    jac_n = (project(dots_ne + [d, 0.0])[0] - pred) / d
+    jac_e = (project(dots_ne + [0.0, d])[0] - pred) / d
+    grey = view.image[..., 1].astype(float)
+    r = 14
+    errors = []
+    for k in np.flatnonzero(ok):
+        J = np.stack([jac_n[k], jac_e[k]], axis=-1)
+        sig = np.sqrt(np.linalg.eigvalsh(DOT_SIGMA_M**2 * J @ J.T))
+        if sig[0] < 1.2 or sig[1] > 4.0:
+            continue
+        i0, j0 = int(round(pred[k, 0])), int(round(pred[k, 1]))
+        if i0 - r < 0 or j0 - r < 0 or i0 + r >= cam.width or j0 + r >= cam.height:
+            continue
+        win = (slice(j0 - r, j0 + r + 1), slice(i0 - r, i0 + r + 1))
+        if not view.valid[win].all():
+            continue
+        w = np.clip(grey[win] - BACKGROUND, 0.0, None)
+        assert w.sum() > 500.0, f"dot {k} missing in the render near pixel {pred[k]}"
+        jj, ii = np.mgrid[win]
+        errors.append(np.array([(w * ii).sum(), (w * jj).sum()]) / w.sum() - pred[k])
+    return np.asarray(errors)
+
+
+def test_flat_terrain_renders_exactly_as_without(dot_map) -> None:
+    from vision.terrain import FlatTerrain
+
+    geo, _ = dot_map
+    R, pos, h = _euler(20, 0, 30), (-40.0, -20.0), 80.0
+    a = render_reference_view(geo, DISTORTED, R, pos, h)
+    b = render_reference_view(geo, DISTORTED, R, pos, h, terrain=FlatTerrain(0.0))
+    np.testing.assert_array_equal(a.image, b.image)
+    np.testing.assert_array_equal(a.valid, b.valid)
+    ga = render_ground_view(a.image, DISTORTED, R, pos, h, gsd_m=0.5, image_valid=a.valid)
+    gb = render_ground_view(a.image, DISTORTED, R, pos, h, gsd_m=0.5, image_valid=a.valid,
+                            terrain=FlatTerrain(0.0))
+    np.testing.assert_array_equal(ga.image, gb.image)
+
+
+@pytest.mark.parametrize(("kind", "cam"), [("slope", PLAIN), ("hill", DISTORTED)])
+def test_terrain_render_dots_and_round_trip(dot_map, kind: str, cam: CameraModel) -> None:
+    """Dots appear at the projection of their 3-D terrain points (0.2 px; the flat render differs),
+    pixels map back onto the surface, and the terrain ground view puts the dots back at their map
+    position (0.15 m)."""
+    from vision.terrain import HillTerrain, SlopeTerrain
+
+    geo, dots = dot_map
+    terrain = (SlopeTerrain(0.0, 0.2, 60.0) if kind == "slope"
+               else HillTerrain(0.0, 20.0, 40.0, north_m=30.0, east_m=-10.0))
+    R, pos, h = _euler(5, 0, 20), (-60.0, -30.0), 80.0
+    view = render_reference_view(geo, cam, R, pos, h, terrain=terrain)
+    assert view.crop_from_image is None and view.terrain is terrain and view.valid.mean() > 0.5
+    err = _dot_errors_3d(view, cam, R, pos, h, dots, terrain)
+    assert len(err) >= 6 and np.abs(err).max() < 0.2, (len(err), np.abs(err).max())
+    flat = render_reference_view(geo, cam, R, pos, h)
+    both = flat.valid & view.valid
+    assert np.abs(flat.image[both].astype(int) - view.image[both].astype(int)).mean() > 1.0
+    # pixels back to the ground: on the terrain surface
+    hit = view.ground_from_pixel(np.array([[cam.cx, cam.cy], [cam.cx, 10.0]]))
+    assert hit.valid.all()
+    up = terrain.height_above_reference_m(hit.north_m, hit.east_m)
+    rays = cam.nav_rays_from_pixel(np.array([[cam.cx, cam.cy], [cam.cx, 10.0]]), R)
+    pts = np.array([pos[0], pos[1], -h]) + hit.slant_range_m[:, None] * rays
+    np.testing.assert_allclose(-pts[:, 2], up, atol=1e-3)
+    ground = render_ground_view(view.image, cam, R, pos, h, gsd_m=0.25, image_valid=view.valid,
+                                terrain=terrain)
+    px = ground.pixel_from_ne(dots)
+    grey = ground.image[..., 1].astype(float)
+    r, errs = 12, []
+    for k, (i, j) in enumerate(np.rint(px).astype(int)):
+        win = (slice(j - r, j + r + 1), slice(i - r, i + r + 1))
+        if j - r < 0 or i - r < 0 or j + r >= grey.shape[0] or i + r >= grey.shape[1]:
+            continue
+        if not ground.valid[win].all():
+            continue
+        w = np.clip(grey[win] - BACKGROUND, 0.0, None)
+        jj, ii = np.mgrid[win]
+        c_ij = np.array([(w * ii).sum() / w.sum(), (w * jj).sum() / w.sum()])
+        errs.append(ground.ne_from_pixel(c_ij) - dots[k])
+    assert len(errs) >= 10 and np.abs(np.asarray(errs)).max() < 0.15
+
+
+def test_flatten_terrain_view_looks_like_flat_ground(dot_map) -> None:
+    """A view over a slope, flattened at its pose, shows the dots where a flat-ground camera at
+    the clearance would (0.25 px), and real_from_virtual maps them back onto the 3-D projection."""
+    from vision.render import flatten_terrain_view
+    from vision.terrain import SlopeTerrain
+
+    geo, dots = dot_map
+    terrain = SlopeTerrain(0.0, 0.15, 120.0, north_m=20.0)
+    R, pos, h = _euler(-5, 2, 40), (-50.0, -40.0), 90.0
+    view = render_reference_view(geo, PLAIN, R, pos, h, terrain=terrain)
+    flat = flatten_terrain_view(view.image, PLAIN, R, pos, h, terrain, image_valid=view.valid)
+    axis = PLAIN.nav_rays_from_pixel(np.array([PLAIN.cx, PLAIN.cy]), R)
+    hit = terrain.intersect_rays([pos[0], pos[1], -h], axis)
+    assert flat.plane_up_m == pytest.approx(float(-hit.points_ned[2]))
+    assert flat.height_agl_m == pytest.approx(h - flat.plane_up_m)
+    assert flat.valid.mean() > 0.5
+    ref = render_reference_view(geo, PLAIN, R, pos, flat.height_agl_m)
+    err = _dot_centroid_errors(flat, PLAIN, R, pos, flat.height_agl_m, dots)
+    assert len(err) >= 6 and np.abs(err).max() < 0.25, (len(err), np.abs(err).max())
+    both = ref.valid & flat.valid
+    assert np.median(np.abs(ref.image[both].astype(int) - flat.image[both].astype(int))) <= 2
+    virtual, ok = pixel_from_ground(PLAIN, R, pos, flat.height_agl_m, dots)
+    real = flat.real_from_virtual(virtual[ok])
+    p = terrain.ground_points_ned(dots[ok]) - np.array([pos[0], pos[1], -h])
+    want, _ = PLAIN.pixel_from_cam_point(p @ (R @ PLAIN.body_R_cam))
+    np.testing.assert_allclose(real, want, atol=1e-6)

@@ -510,3 +510,54 @@ def test_real_tile_renders_with_texture_at_every_level(shared_data):
         n_kp[lv] = len(orb.detect(cv2.cvtColor(img, cv2.COLOR_BGR2GRAY), None))
     # measured (seed 1): same 634, hard 158 (hard draws contrast 0.72 and 30 % cloud shadow)
     assert n_kp["hard"] >= 100 and n_kp["same"] >= 300, n_kp
+
+
+# ------------------------------------------------------------------------------------------------
+# terrain (vision.terrain): ray casting onto a slope / hill instead of the flat plane
+# ------------------------------------------------------------------------------------------------
+
+
+def test_flat_terrain_renders_identically(smooth_map):
+    from vision.terrain import FlatTerrain
+
+    src = CameraSource.build(smooth_map, "mild", seed=1, area_ne=(-100.0, 100.0, -100.0, 100.0))
+    a = SimulatedCamera(CAM, src).render(POSE, (3.0, -7.0), 50.0, np.random.default_rng(2))
+    b = SimulatedCamera(CAM, src, terrain=FlatTerrain(0.0)).render(POSE, (3.0, -7.0), 50.0,
+                                                                  np.random.default_rng(2))
+    np.testing.assert_array_equal(a[0], b[0])
+    np.testing.assert_array_equal(a[1], b[1])
+    with pytest.raises(InputError, match="terrain"):
+        SimulatedCamera(CAM, src, terrain="builtin:slope")  # type: ignore[arg-type]
+
+
+@pytest.mark.parametrize("kind", ["slope", "hill"])
+def test_terrain_render_matches_texture_at_projected_3d_points(smooth_map, kind):
+    from vision.terrain import HillTerrain, SlopeTerrain
+
+    terrain = (SlopeTerrain(0.0, 0.2, 150.0) if kind == "slope"
+               else HillTerrain(0.0, 15.0, 25.0, north_m=30.0, east_m=10.0))
+    src = CameraSource.build(smooth_map, "same", seed=0)
+    sim = SimulatedCamera(CAM, src, supersample=1, max_mip_level=0, terrain=terrain)
+    cam_ne, h = (3.0, -7.0), 50.0
+    img, valid = sim.render(POSE, cam_ne, h, np.random.default_rng(0))
+    nn, ee = np.meshgrid(np.linspace(-90, 90, 61), np.linspace(-90, 90, 61), indexing="ij")
+    ground = np.stack([nn, ee], -1).reshape(-1, 2)
+    p_nav = terrain.ground_points_ned(ground) - np.array([cam_ne[0], cam_ne[1], -h])
+    uv, ok = CAM.pixel_from_cam_point(p_nav @ (POSE @ CAM.body_R_cam))
+    # keep ground points the camera really sees (not hidden behind the hill): the pixel's own
+    # ray meets the terrain at that point
+    rays = CAM.nav_rays_from_pixel(np.where(ok[:, None], uv, 0.0), POSE)
+    hit = terrain.intersect_rays([cam_ne[0], cam_ne[1], -h], rays)
+    seen = ok & hit.valid & (np.linalg.norm(hit.points_ned[:, :2] - ground, axis=1) < 0.05)
+    inside = seen & (uv[:, 0] > 1) & (uv[:, 0] < CAM.width - 2) & (uv[:, 1] > 1) \
+        & (uv[:, 1] < CAM.height - 2)
+    assert inside.sum() > 300
+    want = _smooth_bgr(ground[inside, 0], ground[inside, 1])
+    err = np.abs(_bilinear(img, uv[inside, 0], uv[inside, 1]) - want)
+    assert err.max() <= 3.0, err.max()
+    assert err.mean() <= 0.7, err.mean()
+    # the flat model would see something else: the same check fails on the flat render
+    flat, _ = SimulatedCamera(CAM, src, supersample=1, max_mip_level=0).render(
+        POSE, cam_ne, h, np.random.default_rng(0))
+    assert np.abs(_bilinear(flat, uv[inside, 0], uv[inside, 1]) - want).mean() > 3.0
+    assert valid[np.round(uv[inside, 1]).astype(int), np.round(uv[inside, 0]).astype(int)].all()

@@ -95,3 +95,40 @@ def test_alfa_over_turku_meets_the_usable_footprint_rule() -> None:
         plan = plan_simulation(spec)
     assert plan.usable_fraction >= 0.9
     assert plan.trajectory.duration_s > 120.0
+
+
+def test_dem_scenario_renders_over_the_terrain_and_records_clearance(small_plan,  # type: ignore[no-untyped-def]
+                                                                     tmp_path: Path) -> None:
+    from fusion.errors import InputError
+    from logs.sim.simulate import terrain_clearance_m
+
+    sloped = dataclasses.replace(SMALL, dem="builtin:slope?grade=0.1&azimuth_deg=45")
+    plan = plan_simulation(sloped)
+    assert plan.terrain is not None and small_plan.terrain is None
+    # truth is unchanged by the DEM (agl_m is above the map's reference elevation)
+    np.testing.assert_array_equal(plan.trajectory.height_agl_m, small_plan.trajectory.height_agl_m)
+    clear = terrain_clearance_m(plan.trajectory, plan.terrain)
+    assert np.ptp(clear) > 5.0  # the orbit flies over ground of varying height
+    src = camera_source(small_plan)
+    a = next(render_frames(small_plan, src, range(1)))[2]
+    b = next(render_frames(plan, src, range(1)))[2]
+    assert np.mean(np.abs(a.astype(int) - b.astype(int))) > 5.0
+    out = write_scenario(plan, tmp_path / "run", progress=False, video=False)
+    record = json.loads((out / "scenario.json").read_text())
+    assert record["spec"]["dem"] == sloped.dem
+    assert record["terrain"]["clearance_m"]["min"] == pytest.approx(float(np.min(
+        terrain_clearance_m(plan.trajectory.at(plan.frame_t_s), plan.terrain))))
+    with (out / "truth.csv").open() as fh:
+        assert tuple(next(csv.DictReader(fh)).keys()) == TRUTH_COLUMNS
+    steep = dataclasses.replace(SMALL, dem="builtin:hill?height_m=150&sigma_m=200")
+    with pytest.raises(InputError, match="above the terrain"):
+        plan_simulation(steep)
+
+
+def test_scenario_dem_key_is_resolved(tmp_path: Path) -> None:
+    (tmp_path / "s.toml").write_text('map = "builtin:procedural"\ndem = "dem.tif"\n')
+    spec = load_scenario(tmp_path / "s.toml")
+    assert spec.dem == str(tmp_path / "dem.tif")
+    (tmp_path / "b.toml").write_text('dem = "builtin:slope?grade=0.1"\n')
+    assert load_scenario(tmp_path / "b.toml").dem == "builtin:slope?grade=0.1"
+    assert "terrain_slope_procedural" in benchmark_scenarios()

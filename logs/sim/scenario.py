@@ -4,6 +4,9 @@ A scenario file (``bench/scenarios/*.toml``) holds the keys of :class:`ScenarioS
 resolved relative to the scenario file, except those starting with ``shared:``, which name a file
 under the real-data folder ``../shared/data`` beside the repository (override with the environment
 variable ``FBNAV_SHARED_DATA``). ``map = "builtin:procedural"`` is the built-in procedural map.
+``dem`` names the terrain under the map (a GeoTIFF DEM or a ``builtin:slope?...`` /
+``builtin:hill?...`` spec, ``docs/terrain.md``); with a DEM, ``agl_m`` is the height above the
+map's **reference** elevation (``ground_elevation_amsl_m``), not above the local ground.
 """
 
 from __future__ import annotations
@@ -52,6 +55,8 @@ class ScenarioSpec:
     name: str = _f("custom", "scenario name")
     map: str = _f("builtin:procedural", "reference map (tiles CSV, image+JSON, GeoTIFF, builtin:procedural)")
     camera_map: str | None = _f(None, "optional second map used as the camera's texture source")
+    dem: str | None = _f(None, "terrain under the map: GeoTIFF DEM (m AMSL), builtin:slope?... or "
+                               "builtin:hill?... (docs/terrain.md); None: flat ground")
     flight: str | None = _f(None, "real tlog whose trajectory is flown (instead of a pattern)")
     pattern: str = _f("racetrack", "synthetic pattern when no flight is given: racetrack, lawnmower, orbit")
     duration_s: float = _f(120.0, "pattern duration (a real flight is used whole unless max_duration_s)")
@@ -125,7 +130,7 @@ def scenario_from_mapping(data: dict[str, Any], base_dir: Path | None, source: s
     kwargs: dict[str, Any] = {}
     for key, value in data.items():
         default = names[key].default
-        if key in ("map", "camera_map", "flight", "camera") and value is not None:
+        if key in ("map", "camera_map", "flight", "camera", "dem") and value is not None:
             if not isinstance(value, str):
                 raise ConfigError(f"{source}: {key} must be a path string")
             value = resolve_path(value, base_dir)

@@ -47,12 +47,13 @@ from logs.sim.guidance import guided
 from logs.sim.placement import USABLE_VALID_FRACTION, Placement, place_on_map
 from logs.sim.scenario import ScenarioSpec
 from logs.sim.sensors import SensorSpec, SimulatedSensors, simulate_sensors
-from logs.sim.trajectory import Trajectory, from_log, synthetic
+from logs.sim.trajectory import Trajectory, TruthState, from_log, synthetic
 from logs.tlog_reader import read_tlog
 from logs.tlog_writer import write_tlog
 from vision.camera import CameraModel, load_camera
 from vision.maps import GeoMap, load_map
 from vision.simcam import CameraSource, SimulatedCamera, blur_from_motion
+from vision.terrain import Terrain, load_terrain
 
 TRUTH_COLUMNS = (
     "t_s", "lat_deg", "lon_deg", "alt_amsl_m", "height_agl_m", "north_m", "east_m", "roll_deg",
@@ -85,6 +86,7 @@ class SimulationPlan:
     frame_t_s: NDArray[np.float64]
     frame_valid: NDArray[np.float64]
     true_camera: CameraModel  # the camera that takes the pictures (mount/focal errors applied)
+    terrain: Terrain | None = None  # the scenario's DEM (None: flat ground at the map elevation)
 
     @property
     def usable_fraction(self) -> float:
@@ -149,8 +151,40 @@ def plan_simulation(spec: ScenarioSpec) -> SimulationPlan:
     # placement already scored every frame's true footprint (footprint_valid_fraction, same cut)
     frame_t = np.asarray(placement.frame_t_s, dtype=float)
     valid = np.asarray(placement.per_frame_valid, dtype=float)
+    terrain = load_terrain(spec.dem, geo_map) if spec.dem else None
+    if terrain is not None:
+        check_terrain_clearance(spec, traj, terrain)
     return SimulationPlan(spec, geo_map, camera_map, camera, traj, placement, sensor_spec, sensors,
-                          frame_t, valid, true_camera_for(spec, camera))
+                          frame_t, valid, true_camera_for(spec, camera), terrain)
+
+
+MIN_TERRAIN_CLEARANCE_M = 10.0
+"""Refuse a DEM scenario whose track comes closer than this to the ground (or leaves the DEM)."""
+
+
+def terrain_clearance_m(traj: Trajectory | TruthState, terrain: Terrain) -> NDArray[np.float64]:
+    """Height of the trajectory above the terrain at every truth sample (m; NaN off the DEM).
+
+    The trajectory's ``height_agl_m`` is above the map's reference elevation (its AMSL altitude
+    minus ``ground_elevation_amsl_m``), so the clearance is that minus the terrain's height above
+    the reference.
+    """
+    return np.asarray(traj.height_agl_m - terrain.height_above_reference_m(traj.north_m,
+                                                                           traj.east_m))
+
+
+def check_terrain_clearance(spec: ScenarioSpec, traj: Trajectory, terrain: Terrain) -> None:
+    """One-line InputError when the placed track leaves the DEM or flies too close to the ground."""
+    clear = terrain_clearance_m(traj, terrain)
+    if not np.all(np.isfinite(clear)):
+        k = int(np.flatnonzero(~np.isfinite(clear))[0])
+        raise InputError(f"scenario {spec.name}: the track leaves the DEM {spec.dem} at "
+                         f"t = {traj.t_s[k]:.1f} s")
+    k = int(np.argmin(clear))
+    if clear[k] < MIN_TERRAIN_CLEARANCE_M:
+        raise InputError(f"scenario {spec.name}: the track is {clear[k]:.1f} m above the terrain "
+                         f"at t = {traj.t_s[k]:.1f} s (< {MIN_TERRAIN_CLEARANCE_M:.0f} m); raise "
+                         "agl_m (it is above the map's reference elevation) or flatten the DEM")
 
 
 def true_camera_for(spec: ScenarioSpec, camera: CameraModel) -> CameraModel:
@@ -189,7 +223,7 @@ def render_frames(
     cv2.setNumThreads(1)
     cv2.setRNGSeed(sub_seed(plan.spec.seed, "cv2") & 0x7FFFFFFF)
     source = source or camera_source(plan)
-    simcam = SimulatedCamera(plan.true_camera, source)
+    simcam = SimulatedCamera(plan.true_camera, source, terrain=plan.terrain)
     traj = plan.trajectory
     exposure = EXPOSURE_S[plan.spec.appearance]
     dt = 1.0 / traj.rate_hz
@@ -205,7 +239,10 @@ def render_frames(
                    -(s.height_agl_m[1] - s.height_agl_m[0]) / dt]
             R1 = nav_R_body_from_euler(float(s.roll_rad[1]), float(s.pitch_rad[1]), float(s.yaw_rad[1]))
             rates = _body_rates(R, R1, dt)
-            blur_px, blur_angle = blur_from_motion(plan.true_camera, R, h, vel, rates, exposure)
+            h_blur = h if plan.terrain is None else max(float(terrain_clearance_m(
+                traj.at(np.array([t])), plan.terrain)[0]), 1.0)  # nadir clearance
+            blur_px, blur_angle = blur_from_motion(plan.true_camera, R, h_blur, vel, rates,
+                                                   exposure)
         rng = np.random.default_rng(np.random.SeedSequence([sub_seed(plan.spec.seed, "frames"), k]))
         image, valid = simcam.render(R, pos, h, rng, blur_px=blur_px, blur_angle_rad=blur_angle)
         yield k, t, image, valid
@@ -248,12 +285,25 @@ def scenario_record(plan: SimulationPlan, n_frames: int) -> dict[str, Any]:
         "placement": {"rotation_deg": math.degrees(plan.placement.rotation_rad),
                       "north_m": plan.placement.north_m, "east_m": plan.placement.east_m,
                       "valid_fraction_mean": float(np.mean(plan.frame_valid))},
+        "terrain": None if plan.terrain is None else _terrain_record(plan),
         "frames": n_frames,
         "usable_footprint_rule": {"frame_valid_at_least": USABLE_VALID_FRACTION,
                                   "usable_fraction": plan.usable_fraction,
                                   "usable": plan.usable_fraction >= 0.9},
         "versions": _versions(),
     }
+
+
+def _terrain_record(plan: SimulationPlan) -> dict[str, Any]:
+    """The DEM and the track's clearance above it (``scenario.json``; truth.csv is unchanged)."""
+    assert plan.terrain is not None
+    clear = terrain_clearance_m(plan.trajectory.at(plan.frame_t_s), plan.terrain)
+    return {"dem": plan.spec.dem, "model": plan.terrain.name,
+            "reference_amsl_m": plan.terrain.reference_amsl_m,
+            "max_grade": plan.terrain.max_grade,
+            "height_agl_m_is_above": "the map's reference elevation (ground_elevation_amsl_m)",
+            "clearance_m": {"min": float(np.min(clear)), "mean": float(np.mean(clear)),
+                            "max": float(np.max(clear))}}
 
 
 def _write_truth(path: Path, plan: SimulationPlan) -> None:

@@ -12,6 +12,15 @@ The ground intersection is the same test as :func:`vision.camera.intersect_groun
 valid when ``down >= sin(min_depression)`` and the slant range ``h / down <= max_slant_range``),
 written in float32 for speed; ``tests/test_simcam.py`` checks the two agree.
 
+Terrain (``terrain=`` a non-flat :class:`vision.terrain.Terrain`): every sub-pixel ray is
+intersected with the terrain instead (a coarse lattice of rays is searched from the camera and
+seeds a per-ray Newton refinement, :meth:`~vision.terrain.Terrain.intersect_rays`); the camera
+sits ``height_agl_m`` above the map's **reference** elevation, the mip level follows the sub-pixel's
+ground footprint ``range / (f sqrt(incidence))``, the horizon cut is the same depression test plus
+a terrain hit within the slant range. Occlusion is handled (first hit along the ray); shading by
+the slope is not modelled. Without a terrain (or with a ``FlatTerrain``) the flat projective path
+runs unchanged.
+
 Pixels whose ray fails the horizon cut get a sky gradient (haze at the cut, blue above); ground
 pixels without valid source texture (off the source area, map gap, nodata) get a neutral grey
 "unknown terrain" texture anchored to the ground. ``valid`` is True only where every sub-sample
@@ -34,6 +43,7 @@ from fusion.errors import InputError
 from vision.camera import CameraModel
 from vision.simcam.appearance import apply_frame_effects, vignette_gain
 from vision.simcam.source import CameraSource
+from vision.terrain import Terrain, intersect_ray_grid
 
 ImageArray = NDArray[np.uint8]
 BoolArray = NDArray[np.bool_]
@@ -43,6 +53,7 @@ SKY_HAZE_BGR = (228, 218, 206)
 SKY_ZENITH_BGR = (205, 150, 95)
 _UNKNOWN_CELL_M = 0.5
 _UNKNOWN_SIZE = 256  # a power of two (coordinates are wrapped with a bit mask)
+_TERRAIN_STRIDE = 8  # sub-pixels between the coarse ray–terrain searches that seed the rest
 
 
 def _unknown_texture(seed: int) -> ImageArray:
@@ -97,15 +108,21 @@ class SimulatedCamera:
     """
 
     def __init__(self, camera: CameraModel, source: CameraSource, supersample: int = 2,
-                 num_threads: int | None = 1, max_mip_level: int = 5) -> None:
+                 num_threads: int | None = 1, max_mip_level: int = 5,
+                 terrain: Terrain | None = None) -> None:
         if (isinstance(supersample, bool) or not isinstance(supersample, int)
                 or not 1 <= supersample <= 4):
             raise InputError(f"simulated camera: supersample {supersample!r} must be 1, 2, 3 or 4")
         if not 0 <= int(max_mip_level) <= 10:
             raise InputError(f"simulated camera: max_mip_level {max_mip_level} outside 0..10")
+        if terrain is not None and not isinstance(terrain, Terrain):
+            raise InputError(f"simulated camera: terrain must be a vision.terrain.Terrain, got "
+                             f"{type(terrain).__name__}")
         self.camera = camera
         self.source = source
         self.supersample = supersample
+        #: ground model; None or a FlatTerrain keeps the flat-ground projective path (unchanged)
+        self.terrain = None if terrain is None or terrain.is_flat else terrain
         self.num_threads = num_threads
         s = supersample
         u = (np.arange(camera.width * s) + 0.5) / s - 0.5
@@ -147,8 +164,10 @@ class SimulatedCamera:
         """The camera image (H×W×3 uint8 BGR) and the H×W mask of pixels that saw valid texture.
 
         ``camera_ne_m`` is the camera's (north, east) in the source's NED frame, ``height_agl_m``
-        its height above the flat ground; ``rng`` drives the per-frame effects only, so equal
-        inputs and an equally seeded ``rng`` give identical arrays.
+        its height above the flat ground — with a terrain, above the map's reference elevation
+        (the camera's NED down is ``-height_agl_m``; its clearance above the ground varies).
+        ``rng`` drives the per-frame effects only, so equal inputs and an equally seeded ``rng``
+        give identical arrays.
         """
         R, cn, ce, h = _check_pose(nav_R_body, camera_ne_m, height_agl_m)
         if not (math.isfinite(max_slant_range_m) and max_slant_range_m > 0):
@@ -186,27 +205,37 @@ class SimulatedCamera:
         Hs, Ws = cam.height * self.supersample, cam.width * self.supersample
         r = self.source.raster
         g = r.gsd_m
-        # ray of pixel (x, y, 1) in NED: M @ (x, y, 1) = (rn, re, rd); it meets the ground at
-        # camera + (h / rd) (rn, re), i.e. source pixel = projective map A @ M of (x, y, 1)
         M = R @ cam.body_R_cam
-        A = np.array([[0.0, h / g, (ce - r.east_min_m) / g],
-                      [-h / g, 0.0, (r.north_max_m - cn) / g], [0.0, 0.0, 1.0]])
-        xy = cv2.perspectiveTransform(self._xy_z1, A @ M)  # Hs×Ws×2 source pixel (x, y)
-        rd = self._x_z1 * np.float32(M[2, 0])
-        rd += self._y_z1 * np.float32(M[2, 1])
-        rd += np.float32(M[2, 2])
-        down = rd * self._inv_norm  # sine of the depression angle of the unit ray
         d_min = max(math.sin(math.radians(min_dep_deg)), h / max_range)
-        ground = down >= d_min  # == intersect_ground's valid: depression and slant-range cut
+        if self.terrain is None:
+            # ray of pixel (x, y, 1) in NED: M @ (x, y, 1) = (rn, re, rd); it meets the ground at
+            # camera + (h / rd) (rn, re), i.e. source pixel = projective map A @ M of (x, y, 1)
+            A = np.array([[0.0, h / g, (ce - r.east_min_m) / g],
+                          [-h / g, 0.0, (r.north_max_m - cn) / g], [0.0, 0.0, 1.0]])
+            xy = cv2.perspectiveTransform(self._xy_z1, A @ M)  # Hs×Ws×2 source pixel (x, y)
+            rd = self._x_z1 * np.float32(M[2, 0])
+            rd += self._y_z1 * np.float32(M[2, 1])
+            rd += np.float32(M[2, 2])
+            down = rd * self._inv_norm  # sine of the depression angle of the unit ray
+            ground = down >= d_min  # == intersect_ground's valid: depression and slant-range cut
+            down2, ground2 = down.reshape(Hs, Ws), ground.reshape(Hs, Ws)
+
+            def at_level(lev: int) -> BoolArray:
+                # footprint h / (f * down^1.5) >= 2^l * gsd  <=>  down <= t_l
+                t = (h / (self._f_ss * g * 2.0**lev)) ** (2.0 / 3.0)
+                return ground2 & (down2 <= t)
+        else:
+            xy, down2, ground2, footprint = self._cast_terrain(M, cn, ce, h, max_range, min_dep_deg)
+
+            def at_level(lev: int) -> BoolArray:
+                return ground2 & (footprint >= np.float32(g * 2.0**lev))
         # sky pixels sample garbage here (finite): they are painted over below
         out = cv2.remap(self._pyramid[0], xy, None, cv2.INTER_LINEAR,
                         borderMode=cv2.BORDER_CONSTANT, borderValue=(0, 0, 0, 0))
-        down2, ground2 = down.reshape(Hs, Ws), ground.reshape(Hs, Ws)
-        # mip level per pixel: footprint h / (f * down^1.5) >= 2^l * gsd  <=>  down <= t_l;
-        # each level overwrites the pixels at or beyond it, so a pixel ends at its own level
+        # mip level per pixel: each level overwrites the pixels at or beyond it, so a pixel ends
+        # at its own level
         for lev in range(1, len(self._pyramid)):
-            t = (h / (self._f_ss * g * 2.0**lev)) ** (2.0 / 3.0)
-            band, mask = _row_band(ground2 & (down2 <= t))
+            band, mask = _row_band(at_level(lev))
             if band is None:
                 break
             sc = np.float32(2.0**-lev)
@@ -239,6 +268,40 @@ class SimulatedCamera:
                    + np.asarray(SKY_ZENITH_BGR, np.float32) * t)
             cv2.copyTo(np.clip(col + 0.5, 0, 255).astype(np.uint8), mask, bgr[band])
         return bgr, ok
+
+    def _cast_terrain(self, M: NDArray[np.float64], cn: float, ce: float, h: float,
+                      max_range: float, min_dep_deg: float) -> tuple[F32, F32, BoolArray, F32]:
+        """Ray–terrain intersection of every sub-pixel (see :mod:`vision.terrain`).
+
+        :func:`vision.terrain.intersect_ray_grid`: a coarse lattice (every
+        :data:`_TERRAIN_STRIDE` sub-pixels) is searched from the camera and seeds the per-pixel
+        refinement. Returns the source pixel coordinates
+        (Hs×Ws×2 float32; off-source for misses), the ray's depression sine, the ground mask
+        (depression cut, hit within the slant range) and the ground footprint of a sub-pixel (m):
+        ``range / (f sqrt(incidence sine))``.
+        """
+        assert self.terrain is not None
+        cam, r, g = self.camera, self.source.raster, self.source.raster.gsd_m
+        Hs, Ws = cam.height * self.supersample, cam.width * self.supersample
+        rays = np.stack([self._x_z1 * self._inv_norm, self._y_z1 * self._inv_norm,
+                         self._inv_norm], axis=-1).astype(np.float64) @ M.T
+        hit = intersect_ray_grid(self.terrain, np.array([cn, ce, -h]), rays.reshape(Hs, Ws, 3),
+                                 max_range, stride=_TERRAIN_STRIDE)
+        hit_pts, hit_range = hit.points_ned.reshape(-1, 3), hit.range_m.reshape(-1)
+        hit_valid = hit.valid.reshape(-1)
+        down = rays[:, 2]
+        ground = hit_valid & (down >= math.sin(math.radians(min_dep_deg)))
+        n = np.where(ground, hit_pts[:, 0], r.north_max_m + 1e4)
+        e = np.where(ground, hit_pts[:, 1], r.east_min_m - 1e4)
+        xy = np.stack([(e - r.east_min_m) / g, (r.north_max_m - n) / g], axis=-1)
+        gn, ge = self.terrain.gradient(n, e)
+        gn, ge = np.nan_to_num(gn), np.nan_to_num(ge)
+        incidence = (down + gn * rays[:, 0] + ge * rays[:, 1]) / np.sqrt(1.0 + gn * gn + ge * ge)
+        fp = np.where(ground, hit_range, 0.0) / (self._f_ss * np.sqrt(np.maximum(incidence,
+                                                                                    0.02)))
+        return (np.ascontiguousarray(xy.reshape(Hs, Ws, 2), dtype=np.float32),
+                down.reshape(Hs, Ws).astype(np.float32), ground.reshape(Hs, Ws),
+                fp.reshape(Hs, Ws).astype(np.float32))
 
 
 def _row_band(mask: BoolArray) -> tuple[slice | None, NDArray[np.uint8]]:

@@ -1,0 +1,368 @@
+"""Terrain-aware ray–ground least squares: the robust solve with 3-D map points from a DEM.
+
+Same model, unknowns, weighting and outputs as :mod:`vision.localize.solve` (read it first), with
+one change: a map point ``(g_n, g_e)`` is no longer on the flat plane but at its terrain height
+``u_i`` above the map's reference elevation, i.e. at NED ``(g_n, g_e, -u_i)``. The camera is
+``height_agl_m`` above the **reference** elevation (barometric AMSL altitude minus
+``GeoMap.ground_elevation_amsl_m`` — exactly the ``height_agl_m`` the localiser prior carries
+today), so ``p_cam = cam_R_nav (g - c)`` with ``c = (north, east, -height)`` and the camera-to-point
+vector ``(g_n - north, g_e - east, height - u_i)``. With every ``u_i = 0`` the projection, the
+Jacobian and the solution equal :func:`vision.localize.solve.solve_pose` (tested).
+
+* :func:`project_terrain` — distorted pixels, depths and the analytic Jacobian (pinhole and
+  Brown–Conrady), columns d/d(north, east, yaw[, roll, pitch, height]).
+* :func:`solve_terrain_pose` — Gauss–Newton / Levenberg like ``solve_pose``; returns its
+  :class:`~vision.localize.solve.PoseSolution` (``height_agl_m`` there is above the reference).
+* :func:`terrain_pixel_covariances`, :func:`terrain_attitude_jacobian` — the pixel noise model and
+  the attitude Jacobian of ``solve.py`` with terrain points (the ground-point Jacobian follows the
+  surface: a map point moved horizontally moves along the slope).
+* :func:`terrain_fix` — what ``RobustLocalizer._solve`` does after matching (solve from a start,
+  re-select inliers among all matches by the pixel residual, up to 4 rounds; covariance) with the
+  map points' DEM heights; map points whose height is unknown (off the DEM, nodata) are dropped.
+
+Pure numpy; no OpenCV. One-line :class:`fusion.errors.InputError` for malformed inputs.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+from numpy.typing import ArrayLike, NDArray
+
+from fusion.errors import InputError
+from fusion.rotations import rot_x, rot_y, wrap_pi
+from vision.camera import CameraModel
+from vision.localize.solve import PoseSolution, inflate
+from vision.terrain import Terrain
+
+FloatArray = NDArray[np.float64]
+BoolArray = NDArray[np.bool_]
+
+_MIN_DEPTH_M = 1e-3
+
+
+def _rotations(camera: CameraModel, roll: float, pitch: float) -> tuple[FloatArray, ...]:
+    """``(A, dA/droll, dA/dpitch)`` with ``A = Ry(pitch) Rx(roll) body_R_cam``."""
+    B = camera.body_R_cam
+    cr, sr, cp, sp = math.cos(roll), math.sin(roll), math.cos(pitch), math.sin(pitch)
+    dRx = np.array([[0.0, 0.0, 0.0], [0.0, -sr, -cr], [0.0, cr, -sr]])
+    dRy = np.array([[-sp, 0.0, cp], [0.0, 0.0, 0.0], [-cp, 0.0, -sp]])
+    Ry, Rx = rot_y(pitch), rot_x(roll)
+    return Ry @ Rx @ B, Ry @ dRx @ B, dRy @ Rx @ B
+
+
+def project_terrain(
+    camera: CameraModel, x: ArrayLike, roll_rad: float, pitch_rad: float, height_agl_m: float,
+    ground_ne_m: FloatArray, ground_up_m: FloatArray, full: bool = False, jacobian: bool = True,
+) -> tuple[FloatArray, FloatArray, FloatArray]:
+    """Distorted pixels ``(N, 2)``, depths ``(N,)`` and Jacobian ``(N, 2, P)`` of 3-D map points.
+
+    ``ground_up_m`` (N,) is each point's height above the reference elevation (m, up positive);
+    otherwise as :func:`vision.localize.solve.project_with_jacobian`.
+    """
+    n, e, yaw = (float(v) for v in np.asarray(x, dtype=float))
+    A, dA_roll, dA_pitch = _rotations(camera, float(roll_rad), float(pitch_rad))
+    c, s = math.cos(yaw), math.sin(yaw)
+    Rz = np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
+    C = (Rz @ A).T  # cam_R_nav
+    g = np.asarray(ground_ne_m, dtype=float)
+    d = np.empty((len(g), 3))
+    d[:, 0] = g[:, 0] - n
+    d[:, 1] = g[:, 1] - e
+    d[:, 2] = float(height_agl_m) - np.asarray(ground_up_m, dtype=float)
+    p = d @ C.T
+    z = p[:, 2]
+    iz = 1.0 / np.where(z > _MIN_DEPTH_M, z, _MIN_DEPTH_M)
+    xn, yn = p[:, 0] * iz, p[:, 1] * iz
+    P = (6 if full else 3) if jacobian else 0
+    dxn = dyn = np.empty((len(g), 0))
+    if P:
+        dRz = np.array([[-s, -c, 0.0], [c, -s, 0.0], [0.0, 0.0, 0.0]])
+        dp = np.empty((len(g), 3, P))
+        dp[:, :, 0] = -C[:, 0]
+        dp[:, :, 1] = -C[:, 1]
+        dp[:, :, 2] = d @ (dRz @ A)
+        if full:
+            dp[:, :, 3] = d @ (Rz @ dA_roll)
+            dp[:, :, 4] = d @ (Rz @ dA_pitch)
+            dp[:, :, 5] = C[:, 2]
+        dxn = (dp[:, 0, :] - xn[:, None] * dp[:, 2, :]) * iz[:, None]
+        dyn = (dp[:, 1, :] - yn[:, None] * dp[:, 2, :]) * iz[:, None]
+    if not camera.has_distortion:
+        uv = np.stack([camera.fx * xn + camera.cx, camera.fy * yn + camera.cy], axis=1)
+        return uv, z, np.stack([camera.fx * dxn, camera.fy * dyn], axis=1)
+    k1, k2, k3, p1, p2 = camera.k1, camera.k2, camera.k3, camera.p1, camera.p2
+    r2 = xn * xn + yn * yn
+    radial = 1.0 + r2 * (k1 + r2 * (k2 + r2 * k3))
+    xd = xn * radial + 2.0 * p1 * xn * yn + p2 * (r2 + 2.0 * xn * xn)
+    yd = yn * radial + p1 * (r2 + 2.0 * yn * yn) + 2.0 * p2 * xn * yn
+    uv = np.stack([camera.fx * xd + camera.cx, camera.fy * yd + camera.cy], axis=1)
+    if not P:
+        return uv, z, np.stack([dxn, dyn], axis=1)
+    d_radial = k1 + r2 * (2.0 * k2 + 3.0 * r2 * k3)
+    j11 = radial + 2.0 * xn * xn * d_radial + 2.0 * p1 * yn + 6.0 * p2 * xn
+    j22 = radial + 2.0 * yn * yn * d_radial + 6.0 * p1 * yn + 2.0 * p2 * xn
+    j12 = 2.0 * xn * yn * d_radial + 2.0 * p1 * xn + 2.0 * p2 * yn
+    du = camera.fx * (j11[:, None] * dxn + j12[:, None] * dyn)
+    dv = camera.fy * (j12[:, None] * dxn + j22[:, None] * dyn)
+    return uv, z, np.stack([du, dv], axis=1)
+
+
+def _pixel_cov(pixel_cov: ArrayLike | float, n: int) -> FloatArray:
+    S = np.asarray(pixel_cov, dtype=float)
+    if S.ndim == 0:
+        if not (math.isfinite(float(S)) and float(S) > 0.0):
+            raise InputError(f"terrain solve: pixel sigma {float(S)} must be positive")
+        return np.broadcast_to(np.eye(2) * float(S) ** 2, (n, 2, 2))
+    if S.shape != (n, 2, 2):
+        raise InputError(f"terrain solve: pixel covariance shape {S.shape}, expected ({n}, 2, 2)")
+    det = S[:, 0, 0] * S[:, 1, 1] - S[:, 0, 1] * S[:, 1, 0]
+    if not (np.all(np.isfinite(S)) and np.all(det > 0.0) and np.all(S[:, 0, 0] > 0.0)):
+        raise InputError("terrain solve: pixel covariances must be finite and positive definite")
+    return S
+
+
+def whitener(S: FloatArray) -> FloatArray:
+    """``L_i`` with ``L_i^T L_i = S_i^-1`` (N, 2, 2), lower triangular."""
+    a = np.sqrt(S[:, 0, 0])
+    b = S[:, 1, 0] / a
+    c = np.sqrt(np.maximum(S[:, 1, 1] - b * b, 1e-300))
+    L = np.zeros(S.shape)
+    L[:, 0, 0] = 1.0 / a
+    L[:, 1, 0] = -b / (a * c)
+    L[:, 1, 1] = 1.0 / c
+    return L
+
+
+def apply_lower(L: FloatArray, v: FloatArray) -> FloatArray:
+    """``L_i @ v_i`` for ``v`` (N, 2) or (N, 2, K)."""
+    if v.ndim == 2:
+        return np.stack([L[:, 0, 0] * v[:, 0], L[:, 1, 0] * v[:, 0] + L[:, 1, 1] * v[:, 1]], axis=1)
+    a, b, c = L[:, 0, 0, None], L[:, 1, 0, None], L[:, 1, 1, None]
+    return np.stack([a * v[:, 0], b * v[:, 0] + c * v[:, 1]], axis=1)
+
+
+def solve_terrain_pose(
+    camera: CameraModel, uv_px: ArrayLike, ground_ne_m: ArrayLike, ground_up_m: ArrayLike,
+    roll_rad: float, pitch_rad: float, height_agl_m: float, initial: ArrayLike,
+    pixel_cov: ArrayLike | float = 1.0, max_iterations: int = 15,
+    scale_by_residuals: bool = False, tol_m: float = 1e-10,
+    attitude_sigmas: tuple[float, float, float] | None = None,
+) -> PoseSolution:
+    """:func:`vision.localize.solve.solve_pose` with map points at heights ``ground_up_m`` (N,)
+    above the reference elevation; ``height_agl_m`` is the camera's height above the reference."""
+    uv = np.asarray(uv_px, dtype=float)
+    g = np.asarray(ground_ne_m, dtype=float)
+    up = np.asarray(ground_up_m, dtype=float)
+    if uv.ndim != 2 or uv.shape[1] != 2 or g.shape != uv.shape or up.shape != (len(uv),):
+        raise InputError(f"terrain solve: pixels {uv.shape}, ground points {g.shape} and heights "
+                         f"{up.shape} must be (N, 2), (N, 2), (N,)")
+    if len(uv) < 2:
+        raise InputError(f"terrain solve: {len(uv)} correspondence(s); at least 2 are needed")
+    if not (np.all(np.isfinite(uv)) and np.all(np.isfinite(g)) and np.all(np.isfinite(up))):
+        raise InputError("terrain solve: pixels, ground points or heights contain NaN or inf")
+    if not math.isfinite(height_agl_m):
+        raise InputError(f"terrain solve: camera height {height_agl_m} m must be finite")
+    S = _pixel_cov(pixel_cov, len(uv))
+    x0 = np.asarray(initial, dtype=float)
+    if x0.shape != (3,) or not np.all(np.isfinite(x0)):
+        raise InputError(f"terrain solve: initial pose {initial!r} must be (north, east, yaw)")
+    a0 = np.array([roll_rad, pitch_rad, height_agl_m], dtype=float)
+    full = attitude_sigmas is not None
+    if full:
+        sig_a = np.asarray(attitude_sigmas, dtype=float)
+        if sig_a.shape != (3,) or not np.all(np.isfinite(sig_a)) or np.any(sig_a <= 0):
+            raise InputError(f"terrain solve: attitude sigmas {attitude_sigmas!r} must be 3 > 0")
+        x, prior_w = np.concatenate([x0, a0]), 1.0 / sig_a
+    else:
+        x, prior_w = x0.copy(), np.zeros(0)
+    P = len(x)
+    L = whitener(S)
+
+    def evaluate(xv: FloatArray) -> tuple[float, FloatArray, FloatArray, FloatArray, FloatArray,
+                                          BoolArray]:
+        a = xv[3:] if full else a0
+        proj, depth, J = project_terrain(camera, xv[:3], a[0], a[1], a[2], g, up, full)
+        ok = depth > _MIN_DEPTH_M
+        rw = apply_lower(L, np.where(ok[:, None], proj - uv, 0.0))
+        Jw = (apply_lower(L, J) * ok[:, None, None]).reshape(-1, P)
+        r_all, J_all = rw.reshape(-1), Jw
+        if full:
+            r_all = np.concatenate([r_all, (xv[3:] - a0) * prior_w])
+            J_all = np.concatenate([Jw, np.hstack([np.zeros((3, 3)), np.diag(prior_w)])])
+        return float(r_all @ r_all), r_all, J_all, rw, Jw, ok
+
+    cost, r_all, J_all, rw, Jpx, ok = evaluate(x)
+    lam, iterations, converged = 1e-9, 0, False
+    for iterations in range(1, max_iterations + 1):  # noqa: B007 (reported)
+        H, grad = J_all.T @ J_all, J_all.T @ r_all
+        accepted, step = False, np.zeros(P)
+        for _ in range(12):
+            try:
+                step = -np.asarray(np.linalg.solve(H + lam * np.diag(np.diag(H) + 1e-12), grad),
+                                   dtype=float)
+            except np.linalg.LinAlgError:
+                lam *= 10.0
+                continue
+            trial = evaluate(x + step)
+            if trial[0] <= cost * (1.0 + 1e-12) + 1e-18:
+                x = x + step
+                cost, r_all, J_all, rw, Jpx, ok = trial
+                lam, accepted = max(lam * 0.1, 1e-12), True
+                break
+            lam *= 10.0
+        if not accepted:
+            converged = True
+            break
+        metres = np.abs(step[[0, 1, 5]] if full else step[:2])
+        radians = np.abs(step[2:5] if full else step[2:3])
+        if np.all(metres < tol_m) and np.all(radians < 0.01 * tol_m):
+            converged = True
+            break
+    n_used = int(np.count_nonzero(ok))
+    chi2 = float(np.sum(rw * rw))
+    factor = max(chi2 / max(2 * n_used - P, 1), 1.0)
+    info = Jpx.T @ Jpx
+    if scale_by_residuals:
+        info = info / factor
+    if full:
+        info = info + np.diag(np.r_[0.0, 0.0, 0.0, prior_w**2])
+    ev = np.linalg.eigvalsh(info) if np.all(np.isfinite(info)) else np.zeros(1)
+    if n_used < 2 or ev[0] <= 1e-14 * ev[-1]:
+        raise InputError(f"terrain solve: geometry is degenerate ({n_used} usable points)")
+    cov_full = np.linalg.inv(info)
+    cov_full = 0.5 * (cov_full + cov_full.T)
+    a = x[3:] if full else a0
+    proj, _, _ = project_terrain(camera, x[:3], a[0], a[1], a[2], g, up, jacobian=False)
+    res = np.where(ok[:, None], proj - uv, 0.0)
+    rms = float(math.sqrt(np.sum(res * res) / max(n_used, 1)))
+    return PoseSolution(float(x[0]), float(x[1]), wrap_pi(float(x[2])), wrap_pi(float(a[0])),
+                        float(a[1]), float(a[2]), cov_full[:3, :3].copy(), cov_full, res,
+                        np.sum(rw * rw, axis=1), ok, rms, chi2, factor, iterations, converged,
+                        full)
+
+
+def terrain_attitude_jacobian(camera: CameraModel, uv_px: FloatArray, ground_ne_m: FloatArray,
+                              ground_up_m: FloatArray, solution: PoseSolution,
+                              pixel_cov: ArrayLike | float = 1.0) -> FloatArray:
+    """``d (north, east, yaw) / d (roll, pitch, height)`` (3×3) at a fixed-attitude solution."""
+    keep = solution.used
+    S = _pixel_cov(pixel_cov, len(uv_px))[keep]
+    _, _, J = project_terrain(camera, solution.x, solution.roll_rad, solution.pitch_rad,
+                              solution.height_agl_m, np.asarray(ground_ne_m)[keep],
+                              np.asarray(ground_up_m)[keep], full=True)
+    Jw = apply_lower(whitener(S), J).reshape(-1, 6)
+    Jx, Ja = Jw[:, :3], Jw[:, 3:]
+    return -np.asarray(np.linalg.solve(Jx.T @ Jx, Jx.T @ Ja), dtype=float)
+
+
+def terrain_pixel_covariances(
+    camera: CameraModel, x: ArrayLike, roll_rad: float, pitch_rad: float, height_agl_m: float,
+    ground_ne_m: FloatArray, ground_up_m: FloatArray, scale_cam: ArrayLike, scale_map: ArrayLike,
+    gsd_m: float, sigma_px: float, ground_gradient: tuple[FloatArray, FloatArray] | None = None,
+) -> FloatArray:
+    """:func:`vision.localize.solve.pixel_covariances` for 3-D map points (N, 2, 2) px².
+
+    ``ground_gradient`` ``(du/dnorth, du/deast)`` per point makes a horizontal keypoint error move
+    the point along the surface (default: flat locally).
+    """
+    _, _, J = project_terrain(camera, x, roll_rad, pitch_rad, height_agl_m, ground_ne_m,
+                              ground_up_m, full=True)
+    Jg = -J[:, :, :2].copy()  # d pixel / d horizontal ground point at fixed height
+    if ground_gradient is not None:  # d pixel / d u = - d pixel / d height (vector (.., h - u))
+        gn, ge = (np.asarray(v, dtype=float) for v in ground_gradient)
+        Jg[:, :, 0] -= J[:, :, 5] * gn[:, None]
+        Jg[:, :, 1] -= J[:, :, 5] * ge[:, None]
+    k = (gsd_m * gsd_m) * (np.asarray(scale_cam) ** 2 + np.asarray(scale_map) ** 2)
+    S = np.einsum("nij,nkj->nik", Jg, Jg) * k[:, None, None]
+    S[:, 0, 0] += 1.0
+    S[:, 1, 1] += 1.0
+    return S * sigma_px**2
+
+
+def normalized_sq_terrain(camera: CameraModel, solution: PoseSolution, uv_px: FloatArray,
+                          ground_ne_m: FloatArray, ground_up_m: FloatArray,
+                          pixel_cov: FloatArray) -> FloatArray:
+    """Squared Mahalanobis pixel residual of every correspondence (inf behind the camera)."""
+    proj, depth, _ = project_terrain(camera, solution.x, solution.roll_rad, solution.pitch_rad,
+                                     solution.height_agl_m, ground_ne_m, ground_up_m,
+                                     jacobian=False)
+    r = proj - uv_px
+    a, b, d = pixel_cov[:, 0, 0], pixel_cov[:, 0, 1], pixel_cov[:, 1, 1]
+    nsq = (d * r[:, 0] ** 2 - 2 * b * r[:, 0] * r[:, 1] + a * r[:, 1] ** 2) / (a * d - b * b)
+    return np.where(depth > _MIN_DEPTH_M, nsq, np.inf)
+
+
+@dataclass(frozen=True, slots=True, eq=False)
+class TerrainFix:
+    """Result of :func:`terrain_fix`: camera ``north_m, east_m`` (NED m), ``yaw_rad``, the 3×3
+    ``covariance`` over (north, east, yaw) (m², m·rad, rad²) — with the attitude solved the
+    marginal of the 6-unknown solve, else inflated by ``J_a Sigma_a J_a^T`` as ``robust.py`` does;
+    ``inliers`` over all given matches, ``known_height`` which map points had a DEM height,
+    ``solution`` the final :class:`~vision.localize.solve.PoseSolution` (on the inliers)."""
+
+    north_m: float
+    east_m: float
+    yaw_rad: float
+    covariance: FloatArray
+    inliers: BoolArray
+    known_height: BoolArray
+    ground_up_m: FloatArray
+    solution: PoseSolution
+
+
+def terrain_fix(
+    camera: CameraModel, uv_px: ArrayLike, ground_ne_m: ArrayLike, inliers: ArrayLike,
+    terrain: Terrain, roll_rad: float, pitch_rad: float, height_agl_m: float, initial: ArrayLike,
+    attitude_sigmas: tuple[float, float, float], pixel_cov: ArrayLike | float = 1.0,
+    refine_attitude: bool = True, scale_by_residuals: bool = True,
+    ransac_threshold_px: float = 3.0, pixel_sigma_px: float = 1.0, min_inliers: int = 12,
+    rounds: int = 4,
+) -> TerrainFix:
+    """The robust localiser's solve stage with the map points at their DEM heights.
+
+    ``uv_px`` (N, 2) distorted camera pixels of **all** matches, ``ground_ne_m`` (N, 2) their map
+    ground points, ``inliers`` (N,) the starting inlier mask (the similarity's), ``initial`` the
+    start ``(north, east, yaw)``; ``attitude_sigmas`` ``(roll, pitch, height)`` 1-sigma of the
+    prior. Re-selects inliers as ``RobustLocalizer._solve``: ``nsq <= k^2 max(1, median(nsq_in) /
+    (2 ln 2))``, ``k = ransac_threshold_px / pixel_sigma_px``. Raises :class:`InputError` with a
+    reason when fewer than ``min_inliers`` remain or the geometry is degenerate.
+    """
+    uv = np.asarray(uv_px, dtype=float)
+    g = np.asarray(ground_ne_m, dtype=float)
+    inl = np.asarray(inliers, dtype=bool).copy()
+    if uv.shape != g.shape or uv.ndim != 2 or inl.shape != (len(uv),):
+        raise InputError(f"terrain fix: pixels {uv.shape}, ground {g.shape}, inliers {inl.shape}")
+    up = terrain.height_above_reference_m(g[:, 0], g[:, 1])
+    known = np.isfinite(up)
+    up = np.where(known, up, 0.0)
+    S = _pixel_cov(pixel_cov, len(uv)).copy()
+    inl &= known
+    refine = refine_attitude and min(attitude_sigmas) > 1e-6
+    k2 = (ransac_threshold_px / pixel_sigma_px) ** 2
+    x0 = np.asarray(initial, dtype=float)
+    sol: PoseSolution | None = None
+    for rnd in range(rounds):
+        if int(np.count_nonzero(inl)) < min_inliers:
+            raise InputError(f"terrain fix: {int(np.count_nonzero(inl))} inliers (need "
+                             f"{min_inliers})")
+        sol = solve_terrain_pose(camera, uv[inl], g[inl], up[inl], roll_rad, pitch_rad,
+                                 height_agl_m, x0, S[inl], scale_by_residuals=scale_by_residuals,
+                                 tol_m=1e-4, attitude_sigmas=attitude_sigmas if refine else None)
+        x0 = sol.x
+        if rnd == rounds - 1:
+            break
+        nsq = normalized_sq_terrain(camera, sol, uv, g, up, S)
+        new = known & (nsq <= k2 * max(1.0, float(np.median(nsq[inl])) / (2.0 * math.log(2.0))))
+        if np.array_equal(new, inl):
+            break
+        inl = new
+    assert sol is not None
+    if sol.attitude_solved:
+        cov = sol.covariance
+    else:
+        cov = inflate(sol.covariance, terrain_attitude_jacobian(camera, uv[inl], g[inl], up[inl],
+                                                                sol, S[inl]), attitude_sigmas)
+    return TerrainFix(sol.north_m, sol.east_m, wrap_pi(sol.yaw_rad), cov, inl, known, up, sol)
