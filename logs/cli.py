@@ -17,8 +17,8 @@ from fusion.errors import FbnavError
 
 # Subcommand modules under logs.commands, in the order ``fbnav --help`` lists them.
 COMMANDS = (
-    "demo", "simulate", "locate", "replay", "evaluate", "recover", "link", "scenario", "map_cmd",
-    "bench", "config_cmd",
+    "demo", "simulate", "locate", "replay", "evaluate", "experiment", "recover", "calibrate", "link",
+    "scenario", "map_cmd", "export", "bench", "config_cmd",
 )
 
 
