@@ -52,8 +52,8 @@ import re
 import struct
 import warnings
 from collections import Counter, defaultdict
-from collections.abc import Callable, Iterable, Mapping, Sequence
-from dataclasses import dataclass, field
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass
 from pathlib import Path
 from types import MappingProxyType
 from typing import Any
@@ -62,14 +62,27 @@ import numpy as np
 
 from fusion.errors import InputError, InvalidSampleError, MissingStreamError
 from fusion.types import AirDataSample, AttitudeSample, GlobalPositionSample, GpsSample
+from logs.flight_log import (
+    ATTITUDE,
+    GLOBAL_POSITION_INT,
+    GPS_RAW_INT,
+    STREAMS,
+    VFR_HUD,
+    ClockFit,
+    FlightLog,
+    LogReport,
+    StreamStats,
+    TelemetryLog,
+    check_stream_names,
+    read_flight_log,
+)
+from logs.flight_log import sorted_unique as _sorted_unique
+from logs.flight_log import stream_stats as _stats
 from logs.mavlink_fields import gps_sample_from_gps_raw_int
 
-ATTITUDE = "ATTITUDE"
-VFR_HUD = "VFR_HUD"
-GPS_RAW_INT = "GPS_RAW_INT"
-GLOBAL_POSITION_INT = "GLOBAL_POSITION_INT"
-STREAMS = (ATTITUDE, VFR_HUD, GPS_RAW_INT, GLOBAL_POSITION_INT)
-"""The message types converted to samples (also the names ``require=`` accepts)."""
+__all__ = ["ATTITUDE", "GLOBAL_POSITION_INT", "GPS_RAW_INT", "STREAMS", "VFR_HUD", "ClockFit",
+           "FlightLog", "LogReport", "StreamStats", "TelemetryLog", "fit_receive_clock",
+           "read_flight_log", "read_tlog"]
 
 _BOOT_TIMED = (ATTITUDE, GLOBAL_POSITION_INT)
 _MAV_AUTOPILOT_INVALID = 8
@@ -78,103 +91,6 @@ _UNIX_USEC_THRESHOLD = 1e15
 _REBOOT_STEP_S = 1.0
 _SEGMENT_MARGIN_S = 2.0
 _UNIX_AGREE_S = 0.5
-
-
-@dataclass(frozen=True, slots=True)
-class StreamStats:
-    """Time range (boot seconds), mean rate (Hz) and largest gap (s) of one returned stream."""
-
-    count: int
-    t_first_s: float
-    t_last_s: float
-    rate_hz: float
-    max_gap_s: float
-
-
-@dataclass(frozen=True, slots=True)
-class ClockFit:
-    """``boot_s = offset_s + slope * (receive_s - receive_ref_s)``.
-
-    ``rms_s`` and ``max_abs_residual_s`` are the fit residuals over the inliers: the accuracy of
-    the boot times given to VFR_HUD (a non-linear receive clock, e.g. a sped-up SITL replay, shows
-    up here).
-    """
-
-    receive_ref_s: float
-    offset_s: float
-    slope: float
-    rms_s: float
-    max_abs_residual_s: float
-    n_inliers: int
-    n_points: int
-
-    def boot_from_receive(self, receive_s: Any) -> Any:
-        """Boot time (s) of receive stamps (s, Unix); works on floats and arrays."""
-        dt_s = np.asarray(receive_s, dtype=float) - self.receive_ref_s
-        return self.offset_s + self.slope * dt_s
-
-
-def _empty() -> Mapping[str, Any]:
-    return MappingProxyType({})
-
-
-@dataclass(frozen=True, slots=True)
-class LogReport:
-    """What the reader found and did; mappings are read-only.
-
-    ``message_counts``: every message type of the selected source (all segments);
-    ``other_sources``: ``"sysid:compid"`` -> messages ignored from other sources;
-    ``skipped``: per stream, samples dropped (validation failure, sentinel, outside the segment,
-    duplicate time) with ``skip_reasons`` keyed ``"TYPE: reason"``; ``segments``: boot-time spans
-    of each boot segment (a reboot starts a new one), ``kept_segment`` the index returned.
-    The defaults describe an empty report (for logs built in memory, e.g. by the simulator).
-    """
-
-    source: str = ""
-    sysid: int = 1
-    compid: int = 1
-    message_counts: Mapping[str, int] = field(default_factory=_empty)
-    other_sources: Mapping[str, int] = field(default_factory=_empty)
-    streams: Mapping[str, StreamStats] = field(default_factory=_empty)
-    skipped: Mapping[str, int] = field(default_factory=_empty)
-    skip_reasons: Mapping[str, int] = field(default_factory=_empty)
-    corrupt_packets: int = 0
-    bad_data_reasons: Mapping[str, int] = field(default_factory=_empty)
-    truncated_tail_bytes: int = 0
-    reboots: int = 0
-    segments: tuple[tuple[float, float], ...] = ()
-    kept_segment: int = 0
-    receive_clock: ClockFit | None = None
-    gps_time_source: str = "none"
-    warnings: tuple[str, ...] = ()
-
-    def summary(self) -> str:
-        """A few human-readable lines (for ``fbnav`` commands and logs)."""
-        lines = [f"{self.source}: system {self.sysid} component {self.compid}"]
-        for name, s in self.streams.items():
-            lines.append(f"  {name}: {s.count} samples, {s.t_first_s:.2f}-{s.t_last_s:.2f} s, "
-                         f"{s.rate_hz:.1f} Hz, largest gap {s.max_gap_s:.2f} s")
-        lines += [f"  warning: {w}" for w in self.warnings]
-        return "\n".join(lines)
-
-
-@dataclass(frozen=True, slots=True, eq=False)
-class TelemetryLog:
-    """Samples of one autopilot from one log, each stream sorted by ``t_s`` (boot seconds)."""
-
-    attitude: tuple[AttitudeSample, ...]
-    air_data: tuple[AirDataSample, ...]
-    gps: tuple[GpsSample, ...]
-    global_position: tuple[GlobalPositionSample, ...] = ()
-    report: LogReport = field(default_factory=LogReport)
-
-    def stream(self, name: str) -> tuple[Any, ...]:
-        """Samples of a stream by its message type name (``"ATTITUDE"``, ``"VFR_HUD"``, ...)."""
-        table = {ATTITUDE: self.attitude, VFR_HUD: self.air_data, GPS_RAW_INT: self.gps,
-                 GLOBAL_POSITION_INT: self.global_position}
-        if name not in table:
-            raise InputError(f"unknown stream {name!r}; streams are {', '.join(STREAMS)}")
-        return table[name]
 
 
 # ------------------------------------------------------------------------------------------------
@@ -415,25 +331,6 @@ def _gps_clock(gps: Sequence[_Raw], notes: list[str]) -> tuple[bool, str]:
     return False, "receive stamps via the receive-clock fit"
 
 
-def _stats(samples: Sequence[Any]) -> StreamStats:
-    """Statistics of a non-empty, sorted stream."""
-    t = np.array([s.t_s for s in samples], dtype=float)
-    span = float(t[-1] - t[0])
-    return StreamStats(int(t.size), float(t[0]), float(t[-1]),
-                       (t.size - 1) / span if span > 0 else 0.0,
-                       float(np.max(np.diff(t))) if t.size > 1 else 0.0)
-
-
-def _sorted_unique(samples: Iterable[Any], name: str, skip: Counter[str]) -> tuple[Any, ...]:
-    out: list[Any] = []
-    for s in sorted(samples, key=lambda s: s.t_s):
-        if out and s.t_s == out[-1].t_s:
-            skip[f"{name}: duplicate time"] += 1
-            continue
-        out.append(s)
-    return tuple(out)
-
-
 def read_tlog(
     path: str | Path,
     *,
@@ -450,10 +347,7 @@ def read_tlog(
     file, or one without any MAVLink packet, raises :class:`~fusion.errors.InputError`.
     """
     p = Path(path)
-    unknown = [r for r in require if r not in STREAMS]
-    if unknown:
-        raise InputError(f"read_tlog: unknown stream(s) {', '.join(unknown)}; "
-                         f"streams are {', '.join(STREAMS)}")
+    check_stream_names(require, "read_tlog")
     if not p.is_file():
         raise InputError(f"{p}: telemetry log not found")
     scan = _scan(p, dialect)
@@ -556,6 +450,7 @@ def read_tlog(
         truncated_tail_bytes=scan.trailing_bytes,
         reboots=len(starts), segments=tuple(segments), kept_segment=kept,
         receive_clock=clock, gps_time_source=gps_time_source, warnings=tuple(notes),
+        stream_sources=MappingProxyType({n: n for n in STREAMS if out[n]}),
     )
     log = TelemetryLog(out[ATTITUDE], out[VFR_HUD], out[GPS_RAW_INT], out[GLOBAL_POSITION_INT],
                        report)

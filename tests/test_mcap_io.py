@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import json
 import math
 import struct
 from pathlib import Path
@@ -69,6 +70,14 @@ def test_json_is_deterministic_and_never_nan() -> None:
     g = GpsSample(1.0, 60.0, 22.0, 50.0, fix_type=3, h_acc_m=None, hdop=0.9)
     assert ch.json_bytes(ch.sample_record(g, used=True)) == ch.json_bytes(
         ch.sample_record(g, used=True))
+    # the direct path (plain values) and the cleaning path (numpy / NaN) give the same bytes
+    rng = np.random.default_rng(4)
+    for _ in range(50):
+        values = rng.normal(size=4) * 10.0 ** rng.integers(-8, 8, size=4)
+        plain = {"x": [float(v) for v in values], "ok": True, "n": None, "k": 3, "s": "é"}
+        numpyish = {"x": values, "ok": np.bool_(True), "n": None, "k": np.int64(3), "s": "é"}
+        assert ch.json_bytes(plain) == ch.json_bytes(numpyish) == json.dumps(
+            plain, sort_keys=True, separators=(",", ":")).encode()
 
 
 def test_negative_or_nan_log_time_is_an_error(tmp_path: Path) -> None:

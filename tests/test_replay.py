@@ -24,7 +24,7 @@ import numpy as np
 import pytest
 
 from fusion.config import FbnavConfig, override
-from fusion.errors import ConfigError, InputError, MissingStreamError
+from fusion.errors import InputError, MissingStreamError
 from fusion.localizer import LocalizerPrior
 from fusion.types import CameraFrame, NoFix, NoFixReason
 from logs import mcap_io as ch
@@ -236,6 +236,9 @@ def test_without_video_dead_reckoning_and_gps_only_with_gps_denial(
     assert not [d for d in decoded(out, ch.DIAGNOSTICS) if d["source"] == "gps" and d["t_s"] >= 1.5]
     sol = decoded(out, ch.NAV_SOLUTION)
     assert sol[-1]["mode"] == "DEAD_RECKONING" and sol[-1]["eph_m"] > 2.0 * sol[5]["eph_m"]
+    again = tmp_path / "dr_again.mcap"  # a recording without frames replays without frames
+    replay(ReplayInputs.recording(out), cfg, again)
+    assert deterministic_messages(again) == deterministic_messages(out)
 
 
 def test_image_folder_with_a_broken_image_records_an_unreadable_frame(
@@ -279,9 +282,6 @@ def test_unusable_inputs_are_one_line_errors(scenario: Path, tmp_path: Path) -> 
     with pytest.raises(MissingStreamError, match="no valid 3D GPS fix"):
         replay(ReplayInputs(scenario / "telemetry.tlog"),
                override(FbnavConfig(), "replay.gps_denied_from_s", 0.0), tmp_path / "z.mcap")
-    with pytest.raises(ConfigError, match="smoother"):
-        replay(ReplayInputs(scenario / "telemetry.tlog"),
-               override(FbnavConfig(), "smoother.enabled", True), tmp_path / "s.mcap")
     with pytest.raises(InputError, match="not a scenario folder"):
         ReplayInputs.scenario(tmp_path, MAP)
     with pytest.raises(InputError, match="--frame-times"):
@@ -350,3 +350,70 @@ def test_real_alfa_flight_without_video_with_gps_denial(tmp_path: Path) -> None:
     assert {s["mode"] for s in before[20:]} == {"GPS"}
     assert after and {s["mode"] for s in after} <= {"DEAD_RECKONING", "LOST"}
     assert after[-1]["eph_m"] > 5.0 * before[-1]["eph_m"]
+
+
+# --------------------------------------------------------------------------------------------------
+# Replaying an fbnav recording, and the smoother
+# --------------------------------------------------------------------------------------------------
+
+
+def test_a_recording_replays_again_to_the_same_messages(run_a: Path, tmp_path: Path) -> None:
+    """scenario -> A; A -> B with A's own config (no --config): every output channel equals A's."""
+    meta = ch.read_metadata(run_a)
+    assert "640" in meta["camera"]["toml"] and meta["inputs"]["map"] == MAP
+    images = list(ch.read_messages(run_a, [ch.IMAGE]))
+    assert [m.sequence for m in images] == list(range(13))  # sequence = video frame index
+    run_b = tmp_path / "b.mcap"
+    assert run_command("replay", [str(run_a), "--out", str(run_b), "--quiet"]) == 0
+    a, b = deterministic_messages(run_a), deterministic_messages(run_b)
+    assert len(a) > 500 and a == b  # frames are passed through, not re-encoded
+    assert ch.read_metadata(run_b)["inputs"]["telemetry"] == str(run_a)
+    with pytest.raises(InputError, match="brings its own frames"):
+        run_command("replay", [str(run_a), "--out", str(tmp_path / "c.mcap"), "--video", "x.mp4"])
+    with pytest.raises(InputError, match="must differ"):
+        replay(ReplayInputs.recording(run_a), FbnavConfig(), run_a)
+
+
+def test_a_recording_with_another_config_differs_where_expected(run_a: Path,
+                                                                 tmp_path: Path) -> None:
+    out = tmp_path / "denied.mcap"
+    cfg = override(FbnavConfig(), "replay.gps_denied_from_s", 1.0)
+    replay(ReplayInputs.recording(run_a), cfg, out)
+    for topic in (ch.ATTITUDE, ch.AIR_DATA, ch.IMAGE, ch.GPS_FIX):  # inputs: unchanged
+        assert [m.data for m in ch.read_messages(out, [topic])] == \
+            [m.data for m in ch.read_messages(run_a, [topic])]
+    used_a = [g["used"] for g in decoded(run_a, ch.GPS)]
+    gps_b = decoded(out, ch.GPS)
+    assert all(used_a) and [g["used"] for g in gps_b] == [g["t_s"] < 1.0 for g in gps_b]
+    sol_a, sol_b = decoded(run_a, ch.NAV_SOLUTION), decoded(out, ch.NAV_SOLUTION)
+    early = [(a, b) for a, b in zip(sol_a, sol_b, strict=False) if a["t_s"] < 1.0]
+    assert len(early) >= 5 and all(a == b for a, b in early)  # before the change: identical
+    late_a = {s["t_s"]: s for s in sol_a if s["t_s"] > 3.1}  # both GPS-denied from here on
+    late_b = {s["t_s"]: s for s in sol_b if s["t_s"] > 3.1}
+    assert set(late_a) == set(late_b) and len(late_a) >= 20
+    assert all(late_a[t]["north_m"] != late_b[t]["north_m"] for t in late_a)
+
+
+def test_smoother_runs_closed_loop_in_replay(run_a: Path, tmp_path: Path) -> None:
+    out = tmp_path / "smoother.mcap"
+    cfg = override(FbnavConfig(), "smoother.enabled", True)
+    result = replay(ReplayInputs.recording(run_a), cfg, out)
+    assert any("smoother" in n for n in result.notes)
+    assert ch.read_metadata(out)["fbnav"]["navigator"] == "smoother"
+    counts, counts_a = ch.topic_counts(out), ch.topic_counts(run_a)
+    for topic in (ch.ATTITUDE, ch.IMAGE, ch.NAV_SOLUTION, ch.NAV_FIX, ch.DR_SOLUTION,
+                  ch.DIAGNOSTICS, ch.VISION_FIX):
+        assert counts[topic] > 0
+    assert abs(counts[ch.NAV_SOLUTION] - counts_a[ch.NAV_SOLUTION]) <= 2
+    assert result.vision_fixes >= 8 and result.fused >= 0.8 * result.vision_fixes
+    # the smoother's prediction is the search prior: the prior of each fix is the smoother's
+    fixes = decoded(out, ch.VISION_FIX_INFO)
+    assert all(f["loop"] == "closed-loop" and f["prior_eph_m"] is not None for f in fixes)
+    sol = decoded(out, ch.NAV_SOLUTION)
+    assert {"VISION"} <= {s["mode"] for s in sol}
+    assert all(math.isfinite(s["north_m"]) and s["eph_m"] > 0 for s in sol)
+    truth = {round(s["t_s"], 1): s for s in decoded(run_a, ch.NAV_SOLUTION)}
+    gaps = [math.hypot(s["north_m"] - truth[round(s["t_s"], 1)]["north_m"],
+                       s["east_m"] - truth[round(s["t_s"], 1)]["east_m"])
+            for s in sol if round(s["t_s"], 1) in truth]
+    assert gaps and max(gaps) < 20.0  # EKF and smoother agree to a few metres on 6 s

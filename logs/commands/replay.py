@@ -5,6 +5,11 @@
 [--smoother] [--gps-denied-from S] [--video-offset S] [--config FILE]`` (see logs/replay.py).
 A scenario folder is read as a real flight would be: telemetry.tlog, video.mp4, frames.csv,
 camera.toml — never truth.csv or scenario.json.
+
+``fbnav replay RUN.mcap --out NEW.mcap [--config FILE] [--map MAP]`` replays an MCAP recorded
+earlier by fbnav from its input channels (logs/mcap_input.py); without ``--config`` the recording's
+own config is used (flags still override it), without ``--map`` its recorded map spec.
+A DataFlash log (.bin) is accepted wherever a tlog is (logs/flight_log.py).
 """
 
 from __future__ import annotations
@@ -16,12 +21,14 @@ from typing import Any
 from fusion.config import override
 from fusion.errors import InputError
 from logs.commands.config_cmd import load_config_file
+from logs.mcap_input import is_mcap, read_recorded_setup
 from logs.replay import ReplayInputs, replay
 
 
 def add_parser(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("replay", help="replay a log (+ video) or a scenario into an MCAP recording")
-    p.add_argument("input", help="scenario folder, or a telemetry log (.tlog)")
+    p.add_argument("input", help="scenario folder, a telemetry log (.tlog), a DataFlash log "
+                   "(.bin) or an MCAP recorded by fbnav replay")
     p.add_argument("--map", help="reference map (tiles CSV, image+JSON, GeoTIFF, builtin:procedural)")
     p.add_argument("--out", required=True, help="output MCAP file")
     frames = p.add_mutually_exclusive_group()
@@ -33,7 +40,8 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
                    help="camera clock minus autopilot clock, s (t_autopilot = t_camera - S)")
     p.add_argument("--mode", choices=("closed-loop", "open-loop"), help="replay.mode")
     p.add_argument("--matcher", choices=("robust", "paper"), help="vision.matcher")
-    p.add_argument("--smoother", action="store_true", default=None, help="smoother.enabled")
+    p.add_argument("--smoother", action="store_true", default=None,
+                   help="smoother.enabled: the GTSAM fixed-lag smoother instead of the EKF")
     p.add_argument("--gps-denied-from", type=float, help="ignore GPS from this boot time, s")
     p.add_argument("--latency", type=float, help="replay.processing_latency_s")
     p.add_argument("--frame-rate", type=float, help="replay.frame_rate_hz (0: every frame)")
@@ -53,6 +61,11 @@ def inputs_from_args(args: argparse.Namespace) -> ReplayInputs:
     changes: dict[str, Any] = {}
     if src.is_dir():
         inputs = ReplayInputs.scenario(src, args.map, args.video_offset)
+    elif src.is_file() and is_mcap(src):
+        if args.video or args.images or args.frame_times:
+            raise InputError(f"{src}: an MCAP recording brings its own frames (no --video, "
+                             "--images or --frame-times)")
+        return ReplayInputs.recording(src, args.map, args.camera)
     elif src.is_file():
         inputs = ReplayInputs(src, args.map, video_offset_s=args.video_offset)
     else:
@@ -72,12 +85,14 @@ def inputs_from_args(args: argparse.Namespace) -> ReplayInputs:
 
 
 def run(args: argparse.Namespace) -> int:
+    inputs = inputs_from_args(args)
     config = load_config_file(args.config)
+    if args.config is None and inputs.is_recording:
+        config = read_recorded_setup(inputs.telemetry).config or config
     for flag, key in _OVERRIDES:
         value = getattr(args, flag, None)
         if value is not None:
             config = override(config, key, value)
-    inputs = inputs_from_args(args)
     result = replay(inputs, config, args.out, progress=not args.quiet)
     print(result.summary())
     return 0

@@ -1,0 +1,301 @@
+"""``fbnav bench replay``: replay speed as a multiple of real time, the per-stage time budget, and
+peak RSS for a one-hour scenario.
+
+Speed. The benchmark scenario (default ``demo_procedural``: a 60 s racetrack over the built-in
+procedural map, frames at 5 Hz) is simulated **once** and cached (below), then replayed closed
+loop with the full pipeline (real localiser, EKF, dead-reckoning twin, MCAP recording) in a fresh
+child process pinned to **one core** (``sched_setaffinity``) with one OpenCV thread and one BLAS
+thread. Reported: log seconds per wall second for the whole call (log reading and set-up included)
+and for the event loop alone, the same from CPU time (``process_time``, less sensitive to a shared
+machine), and the CPU time per stage (:data:`logs.replay.STAGES`, ``process_time``; they add up to
+the CPU time of the whole call):
+
+- ``log_reading`` — reading the telemetry log into samples;
+- ``setup`` — loading the map, building the localiser, opening the video and the MCAP;
+- ``video_decode`` — decoding the selected frames (and grabbing the skipped ones);
+- ``frame_recording`` — the JPEG encode of each frame, the decode the localiser sees, the write;
+- ``navigator`` — EKF (or smoother) and dead-reckoning twin updates, without the localiser;
+- ``localiser`` — the vision matcher;
+- ``telemetry`` — the remainder: recording every input sample and output record (JSON, protobuf,
+  MCAP chunks and compression), solution building, event merging, the progress bar.
+
+Memory. Peak RSS is what matters for an hour-long flight, so it is measured on a **one-hour**
+version of the same pattern scenario (``duration_s = 3600``, same map, same 5 Hz frames). Its
+telemetry is simulated in full (cheap), but its 18 000 frames come from the fast reference
+renderer (:func:`vision.render.render_reference_view`, a homography warp of the map, ~100× cheaper
+than the simulator's independent ray caster, which would take hours for an hour of frames). The
+frames are real 640×480 images at the true poses, so the localiser finds fixes and the whole
+pipeline runs as usual; only their appearance is the map's own (memory, not accuracy, is measured
+here). The folder is built once and cached, then replayed like the short one in a child process
+whose RSS is sampled every second by the parent (``psutil``) next to the child's ``ru_maxrss``. The
+samples show whether memory is flat over the hour (RSS at each quarter of the run and the growth
+between the second and the last quarter, in MB per hour). ``memory_duration_s`` makes it shorter
+(the result then says so); the one-hour target is only called met when the run was an hour long.
+
+Cache: ``$FBNAV_CACHE`` or ``<tempdir>/fbnav-bench-cache``, one folder per scenario named with a
+hash of its full specification, written under a temporary name and renamed when complete.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import dataclasses
+import hashlib
+import json
+import math
+import multiprocessing
+import os
+import shutil
+import tempfile
+import time
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from fusion.config import FbnavConfig, override
+from fusion.errors import InputError
+from logs.sim.scenario import ScenarioSpec, benchmark_scenarios, load_scenario
+
+DEFAULT_SCENARIO = "demo_procedural"
+ONE_HOUR_S = 3600.0
+TARGET_SPEED_X = 10.0
+TARGET_RSS_MB = 400.0
+RSS_SAMPLE_S = 1.0
+_THREAD_ENV = ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS")
+
+
+def cache_root(cache_dir: str | Path | None = None) -> Path:
+    """The scenario cache folder (created)."""
+    root = Path(cache_dir or os.environ.get("FBNAV_CACHE")
+                or Path(tempfile.gettempdir()) / "fbnav-bench-cache")
+    root.mkdir(parents=True, exist_ok=True)
+    return root
+
+
+def scenario_spec(name: str | Path) -> ScenarioSpec:
+    """A benchmark scenario by name (``fbnav scenario list``) or a scenario TOML path."""
+    known = benchmark_scenarios()
+    if str(name) in known:
+        return load_scenario(known[str(name)])
+    if Path(name).is_file():
+        return load_scenario(name)
+    raise InputError(f"bench replay: unknown scenario {name!r}; known: {', '.join(known)}")
+
+
+def cached_scenario(spec: ScenarioSpec, cache_dir: str | Path | None = None,
+                    progress: bool = False) -> Path:
+    """The simulated folder of ``spec``, simulated on first use and reused after (module doc)."""
+    from logs.sim.simulate import plan_simulation, write_scenario
+
+    text = json.dumps(spec.to_dict(), sort_keys=True, default=str)
+    key = hashlib.sha256(text.encode()).hexdigest()[:16]
+    folder = cache_root(cache_dir) / f"{spec.name}-{key}"
+    if (folder / "frames.csv").is_file() and (folder / "telemetry.tlog").is_file():
+        return folder
+    tmp = folder.with_name(folder.name + f".partial-{os.getpid()}")
+    shutil.rmtree(tmp, ignore_errors=True)
+    write_scenario(plan_simulation(spec), tmp, progress=progress)
+    (tmp / "spec.json").write_text(text)
+    try:
+        tmp.rename(folder)
+    except OSError:  # another process finished first: use its copy
+        shutil.rmtree(tmp, ignore_errors=True)
+    return folder
+
+
+def cached_long_scenario(spec: ScenarioSpec, cache_dir: str | Path | None = None,
+                         progress: bool = False) -> Path:
+    """The memory run's folder: ``spec``'s telemetry simulated in full, frames from the fast
+    reference renderer (module doc), cached like :func:`cached_scenario`."""
+    import csv
+
+    import cv2
+    from tqdm import tqdm
+
+    from fusion.rotations import nav_R_body_from_euler
+    from logs.sim.simulate import plan_simulation, write_scenario
+    from vision.render import render_reference_view
+
+    text = json.dumps({**spec.to_dict(), "camera_frames": "render_reference_view"},
+                      sort_keys=True, default=str)
+    key = hashlib.sha256(text.encode()).hexdigest()[:16]
+    folder = cache_root(cache_dir) / f"{spec.name}-{key}"
+    if (folder / "frames.csv").is_file() and (folder / "video.mp4").is_file():
+        return folder
+    tmp = folder.with_name(folder.name + f".partial-{os.getpid()}")
+    shutil.rmtree(tmp, ignore_errors=True)
+    plan = plan_simulation(spec)
+    write_scenario(plan, tmp, progress=False, video=False)
+    cam = plan.true_camera
+    writer = cv2.VideoWriter(str(tmp / "video.mp4"), cv2.VideoWriter.fourcc(*"mp4v"),
+                             spec.frame_rate_hz, (cam.width, cam.height))
+    if not writer.isOpened():
+        raise InputError(f"{tmp}: OpenCV cannot write mp4v video here")
+    rows = []
+    try:
+        for k, t in enumerate(tqdm(plan.frame_t_s, desc="rendering frames (fast)", unit="frame",
+                                   disable=not progress)):
+            s = plan.trajectory.at(np.array([float(t)]))
+            R = nav_R_body_from_euler(float(s.roll_rad[0]), float(s.pitch_rad[0]),
+                                      float(s.yaw_rad[0]))
+            view = render_reference_view(plan.geo_map, cam, R, (float(s.north_m[0]),
+                                                                float(s.east_m[0])),
+                                         max(float(s.height_agl_m[0]), 1.0))
+            writer.write(np.ascontiguousarray(view.image))
+            rows.append((k, float(t) + spec.video_clock_offset_s))
+    finally:
+        writer.release()
+    with (tmp / "frames.csv").open("w", newline="") as fh:
+        w = csv.writer(fh)
+        w.writerow(["frame_index", "t_s"])
+        w.writerows((k, f"{t:.6f}") for k, t in rows)
+    (tmp / "spec.json").write_text(text)
+    try:
+        tmp.rename(folder)
+    except OSError:
+        shutil.rmtree(tmp, ignore_errors=True)
+    return folder
+
+
+def long_spec(spec: ScenarioSpec, duration_s: float) -> ScenarioSpec:
+    """The same pattern scenario flown for ``duration_s`` (real-flight scenarios cannot be)."""
+    if spec.flight is not None:
+        raise InputError(f"bench replay: scenario {spec.name} flies a real log of fixed length; "
+                         "the memory run needs a pattern scenario (e.g. demo_procedural)")
+    return dataclasses.replace(spec, name=f"{spec.name}-{duration_s:g}s", duration_s=duration_s)
+
+
+def _child(folder: str, map_spec: str, config: FbnavConfig, out: str, conn: Any) -> None:
+    """Child process: one core, one OpenCV thread, replay, send the result back."""
+    if hasattr(os, "sched_setaffinity"):
+        os.sched_setaffinity(0, {min(os.sched_getaffinity(0))})
+    import cv2
+
+    cv2.setNumThreads(1)
+    from logs.replay import ReplayInputs, replay
+
+    try:
+        result = replay(ReplayInputs.scenario(folder, map_spec), config, out)
+        conn.send(("ok", result))
+    except Exception as exc:  # noqa: BLE001 - reported by the parent as one line
+        import traceback
+
+        where = traceback.extract_tb(exc.__traceback__)[-1]
+        conn.send(("error", f"{type(exc).__name__}: {exc} (at {where.filename}:{where.lineno})"))
+    finally:
+        conn.close()
+
+
+def replay_isolated(folder: Path, map_spec: str, config: FbnavConfig, out: Path
+                    ) -> tuple[Any, list[tuple[float, float]]]:
+    """Replay ``folder`` in a fresh child process; (ReplayResult, [(wall_s, rss_mb)] samples)."""
+    import psutil
+
+    ctx = multiprocessing.get_context("spawn")
+    parent_conn, child_conn = ctx.Pipe(duplex=False)
+    saved = {k: os.environ.get(k) for k in _THREAD_ENV}
+    os.environ.update(dict.fromkeys(_THREAD_ENV, "1"))
+    try:
+        proc = ctx.Process(target=_child, args=(str(folder), map_spec, config, str(out),
+                                                child_conn))
+        proc.start()
+    finally:
+        for k, v in saved.items():
+            if v is None:
+                os.environ.pop(k, None)
+            else:
+                os.environ[k] = v
+    child_conn.close()
+    samples: list[tuple[float, float]] = []
+    started = time.perf_counter()
+    handle = psutil.Process(proc.pid)
+    message = None
+    while message is None:
+        if parent_conn.poll(RSS_SAMPLE_S):
+            with contextlib.suppress(EOFError):  # EOF: the child died without an answer
+                message = parent_conn.recv()
+            break
+        with contextlib.suppress(psutil.Error):
+            samples.append((time.perf_counter() - started, handle.memory_info().rss / 2**20))
+        if not proc.is_alive() and not parent_conn.poll():
+            break
+    proc.join()
+    if message is None:
+        raise InputError(f"bench replay: the replay process of {folder} died "
+                         f"(exit code {proc.exitcode})")
+    if message[0] != "ok":
+        raise InputError(f"bench replay: replay of {folder} failed: {message[1]}")
+    return message[1], samples
+
+
+def _speed(result: Any) -> dict[str, Any]:
+    stage = dict(result.stage_s)
+    loop_wall = result.wall_s - stage.get("log_reading", 0.0) - stage.get("setup", 0.0)
+    frames = max(result.frames_used, 1)
+    return {
+        "duration_s": result.duration_s,
+        "frames": result.frames_used,
+        "wall_s": result.wall_s,
+        "cpu_s": result.cpu_s,
+        "speed_x_realtime": result.speed_x_realtime,
+        "loop_speed_x_realtime": result.duration_s / loop_wall if loop_wall > 0 else math.inf,
+        "cpu_speed_x_realtime": result.duration_s / result.cpu_s if result.cpu_s > 0 else math.inf,
+        "stage_s": stage,
+        "stage_ms_per_frame": {k: 1000.0 * v / frames for k, v in stage.items()},
+        "stage_share": {k: v / result.cpu_s for k, v in stage.items()} if result.cpu_s else {},
+        "peak_rss_mb": result.peak_rss_mb,
+    }
+
+
+def _flatness(samples: list[tuple[float, float]], peak_mb: float) -> dict[str, Any]:
+    if len(samples) < 4:
+        return {"rss_samples": len(samples)}
+    n = len(samples)
+    quarters = [samples[min(n - 1, round(q * (n - 1)))][1] for q in (0.25, 0.5, 0.75, 1.0)]
+    t_half, rss_half = samples[n // 2]
+    t_end, rss_end = samples[-1]
+    slope = (rss_end - rss_half) / (t_end - t_half) * 3600.0 if t_end > t_half else 0.0
+    return {"rss_samples": n, "rss_mb_at_quarters": quarters,
+            "sampled_peak_rss_mb": max(r for _, r in samples),
+            "growth_second_half_mb_per_wall_hour": slope, "peak_rss_mb": peak_mb}
+
+
+def bench_replay(scenario: str | Path = DEFAULT_SCENARIO, *, memory: bool = True,
+                 memory_duration_s: float = ONE_HOUR_S, smoother: bool = False,
+                 cache_dir: str | Path | None = None, progress: bool = False) -> dict[str, Any]:
+    """Speed (and, with ``memory``, the one-hour peak RSS) of a closed-loop replay (module doc)."""
+    spec = scenario_spec(scenario)
+    config = override(FbnavConfig(), "smoother.enabled", True) if smoother else FbnavConfig()
+    out_dir = Path(tempfile.mkdtemp(prefix="fbnav-bench-replay-"))
+    try:
+        folder = cached_scenario(spec, cache_dir, progress)
+        result, samples = replay_isolated(folder, spec.map, config, out_dir / "run.mcap")
+        report: dict[str, Any] = {
+            "scenario": spec.name, "map": spec.map, "frame_rate_hz": spec.frame_rate_hz,
+            "navigator": "smoother" if smoother else "ekf", "cache": str(folder),
+            **_speed(result), "target_speed_x_realtime": TARGET_SPEED_X,
+            "speed_target_met": result.speed_x_realtime >= TARGET_SPEED_X,
+            "cpu_count": os.cpu_count(), "load_average_1min": os.getloadavg()[0],
+            "opencv_threads": 1, "cores": 1,
+        }
+        if memory:
+            long = long_spec(spec, memory_duration_s)
+            long_folder = cached_long_scenario(long, cache_dir, progress)
+            (out_dir / "run.mcap").unlink(missing_ok=True)
+            long_result, long_samples = replay_isolated(long_folder, long.map, config,
+                                                        out_dir / "long.mcap")
+            report["memory"] = {
+                "scenario": long.name, "duration_s": long_result.duration_s,
+                "frames": long_result.frames_used, "wall_s": long_result.wall_s,
+                "speed_x_realtime": long_result.speed_x_realtime,
+                **_flatness(long_samples, long_result.peak_rss_mb),
+                "target_rss_mb": TARGET_RSS_MB,
+                "one_hour": long_result.duration_s >= ONE_HOUR_S - 1.0,
+                "rss_target_met": (long_result.peak_rss_mb <= TARGET_RSS_MB
+                                   if long_result.duration_s >= ONE_HOUR_S - 1.0 else None),
+            }
+        report["speed_rss_samples"] = len(samples)
+        return report
+    finally:
+        shutil.rmtree(out_dir, ignore_errors=True)

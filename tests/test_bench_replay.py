@@ -1,0 +1,68 @@
+"""Behaviour of ``fbnav bench replay`` (logs/bench_replay.py) on a tiny scenario: caching, the
+child-process replay, the report's structure. Never timing assertions (speed is measured by the
+command itself, not by tests)."""
+
+from __future__ import annotations
+
+import math
+from pathlib import Path
+
+import pytest
+
+from fusion.errors import InputError
+from logs.bench_replay import bench_replay, cached_scenario, long_spec, scenario_spec
+from logs.replay import STAGES
+
+TINY = """
+name = "tiny"
+map = "builtin:procedural?size_m=700x700&gsd_m=0.5"
+pattern = "orbit"
+duration_s = 2.0
+agl_m = 80.0
+frame_rate_hz = 1.0
+seed = 3
+"""
+
+
+@pytest.fixture(scope="module")
+def tiny(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    path = tmp_path_factory.mktemp("bench") / "tiny.toml"
+    path.write_text(TINY)
+    return path
+
+
+@pytest.fixture(scope="module")
+def cache(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    return tmp_path_factory.mktemp("bench_cache")
+
+
+def test_scenarios_are_simulated_once_and_cached(tiny: Path, cache: Path) -> None:
+    spec = scenario_spec(tiny)
+    folder = cached_scenario(spec, cache)
+    stamp = (folder / "telemetry.tlog").stat().st_mtime_ns
+    assert cached_scenario(spec, cache) == folder  # reused, not simulated again
+    assert (folder / "telemetry.tlog").stat().st_mtime_ns == stamp
+    assert (folder / "video.mp4").is_file() and not list(cache.glob("*.partial-*"))
+    longer = long_spec(spec, 3.0)
+    assert longer.duration_s == 3.0 and longer.name != spec.name
+    with pytest.raises(InputError, match="pattern scenario"):
+        long_spec(scenario_spec("alfa_turku_same"), 3600.0)
+    with pytest.raises(InputError, match="unknown scenario"):
+        scenario_spec("no_such_scenario")
+
+
+def test_bench_report_has_speed_stages_and_a_memory_run(tiny: Path, cache: Path) -> None:
+    report = bench_replay(tiny, memory_duration_s=3.0, cache_dir=cache)
+    assert report["scenario"] == "tiny" and report["frames"] == 3  # 1 Hz over 2 s
+    assert report["duration_s"] == pytest.approx(2.0, abs=0.3)
+    assert set(report["stage_s"]) == set(STAGES)
+    assert all(v >= 0.0 for v in report["stage_s"].values())
+    assert sum(report["stage_s"].values()) == pytest.approx(report["cpu_s"], rel=1e-6)
+    assert report["stage_s"]["localiser"] > 0.0 and report["stage_s"]["video_decode"] > 0.0
+    assert report["speed_x_realtime"] == pytest.approx(report["duration_s"] / report["wall_s"])
+    assert math.isfinite(report["cpu_speed_x_realtime"]) and report["cores"] == 1
+    assert report["peak_rss_mb"] > 50.0  # numpy + OpenCV + gtsam are loaded in the child
+    mem = report["memory"]
+    assert mem["duration_s"] == pytest.approx(3.0, abs=0.3) and mem["frames"] == 4
+    assert mem["one_hour"] is False and mem["rss_target_met"] is None  # too short to judge
+    assert mem["peak_rss_mb"] > 50.0
