@@ -47,15 +47,38 @@ def frozen_covariance(kind: str, name: str, value: Any, shape: tuple[int, int]) 
     m = np.array(value, dtype=float, copy=True)
     if m.shape != shape:
         raise InvalidSampleError(f"{kind}: {name} has shape {m.shape}, expected {shape}")
-    if not np.all(np.isfinite(m)):
+    if not np.isfinite(m).all():
         raise InvalidSampleError(f"{kind}: {name} contains NaN or inf")
-    if not np.allclose(m, m.T, rtol=1e-9, atol=1e-12):
+    # symmetric to within rtol 1e-9 / atol 1e-12 of the largest entry (np.allclose's rule, cheaper)
+    if np.abs(m - m.T).max() > 1e-12 + 1e-9 * np.abs(m).max():
         raise InvalidSampleError(f"{kind}: {name} is not symmetric")
     m = 0.5 * (m + m.T)
-    if np.linalg.eigvalsh(m).min() <= 0.0:
+    if not _positive_definite(m):
         raise InvalidSampleError(f"{kind}: {name} is not positive definite")
     m.setflags(write=False)
     return m
+
+
+def _positive_definite(m: FloatArray) -> bool:
+    """Sylvester's criterion (all leading principal minors > 0) for 1x1..3x3, else Cholesky."""
+    n = m.shape[0]
+    if n > 3:
+        try:
+            np.linalg.cholesky(m)
+        except np.linalg.LinAlgError:
+            return False
+        return True
+    a = m.tolist()
+    if a[0][0] <= 0.0:
+        return False
+    if n == 1:
+        return True
+    det2 = a[0][0] * a[1][1] - a[0][1] * a[1][0]
+    if det2 <= 0.0:
+        return False
+    if n == 2:
+        return True
+    return float(np.linalg.det(m)) > 0.0
 
 
 # --------------------------------------------------------------------------------------------------

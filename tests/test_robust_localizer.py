@@ -161,6 +161,17 @@ def test_relocalisation_finds_a_lost_aircraft(world: dict) -> None:
     assert isinstance(normal, NoFix)
 
 
+def test_exhaustive_relocalisation_agrees_with_the_candidate_shortcut(world: dict) -> None:
+    """``reloc_candidates=0`` (every window matched in full) finds the same aircraft."""
+    s = world["shots"][2]
+    prior = _prior(s, np.random.default_rng(34), (-100.0, 110.0), sigma_m=200.0, relocalise=True)
+    fixes = [RobustLocalizer(world["map"], world["camera"], reloc_candidates=k).locate(
+        CameraFrame(0.0, s.image), prior) for k in (0, 12)]
+    for fix in fixes:
+        assert isinstance(fix, VisionFix), fix
+        assert math.hypot(*_error(fix, s)[:2]) < 3.0
+
+
 def test_same_inputs_give_the_same_fix(world: dict) -> None:
     loc: RobustLocalizer = world["loc"]
     s = world["shots"][1]
@@ -275,3 +286,48 @@ def test_lens_distortion_and_sift(world: dict) -> None:
     fix = sift.locate(CameraFrame(0.0, s1.image), _prior(s1, np.random.default_rng(9)))
     assert isinstance(fix, VisionFix), fix
     assert math.hypot(*_error(fix, s1)[:2]) < 2.0
+
+
+# ------------------------------------------------------------------------------ correspondences
+def test_correspondences_are_the_fix_inliers(world: dict) -> None:
+    """Pixel <-> ground pairs of the inliers reproject within a few pixels at the TRUE pose."""
+    from vision.footprint import image_from_ground_homography
+
+    loc: RobustLocalizer = world["loc"]
+    camera: CameraModel = world["camera"]
+    s = world["shots"][2]
+    corr = loc.correspondences(CameraFrame(0.0, s.image), _prior(s, np.random.default_rng(40)))
+    assert isinstance(corr.result, VisionFix)
+    assert corr.uv_px.shape == corr.ground_ne_m.shape and len(corr.uv_px) == corr.result.quality.inliers
+    H = image_from_ground_homography(camera, nav_R_body_from_euler(s.roll_rad, s.pitch_rad, s.yaw_rad),
+                                     (s.north_m, s.east_m), s.height_m)
+    p = np.c_[corr.ground_ne_m, np.ones(len(corr.ground_ne_m))] @ H.T
+    err = np.hypot(*(p[:, :2] / p[:, 2:3] - corr.uv_px).T)  # default camera: no distortion
+    assert np.median(err) < 2.0 and np.mean(err < 6.0) > 0.9, np.percentile(err, [50, 90])
+    bad = loc.correspondences(CameraFrame(0.0, np.zeros((480, 640), np.uint8)),
+                              _prior(s, np.random.default_rng(41)))
+    assert isinstance(bad.result, NoFix) and bad.uv_px.shape == (0, 2)
+
+
+# ------------------------------------------------------------------------------ configuration
+def test_constructor_knobs_live_in_the_config(world: dict) -> None:
+    from fusion.config import FbnavConfig, VisionConfig, config_from_toml, config_to_toml
+    from fusion.errors import InputError
+
+    text = config_to_toml(FbnavConfig())
+    for name in ("min_valid_overlap", "map_features_per_cell", "max_reloc_windows",
+                 "reloc_features", "coarse_features", "refine_attitude", "feature_index"):
+        assert f"\n{name} = " in text
+    cfg = config_from_toml("[vision]\nmin_valid_overlap = 0.95\ncoarse_features = 150\n"
+                           "feature_index = \"off\"\n")
+    loc = RobustLocalizer(world["map"], world["camera"], cfg.vision)
+    assert loc.min_valid_overlap == 0.95 and loc.coarse_features == 150 and loc.index is None
+    s = world["shots"][0]  # footprint >= 80 % valid, below the 95 % asked for
+    out = loc.locate(CameraFrame(0.0, s.image), _prior(s, np.random.default_rng(42)))
+    overlap = out.quality.valid_overlap
+    assert isinstance(out, NoFix) == (overlap < 0.95), (out, overlap)
+    assert RobustLocalizer(world["map"], world["camera"], refine_attitude=False).refine_attitude is False
+    with pytest.raises(InputError, match="unknown setting"):
+        RobustLocalizer(world["map"], world["camera"], no_such_knob=1)
+    with pytest.raises(InputError, match="max_raster_px"):
+        RobustLocalizer(world["map"], world["camera"], VisionConfig(max_raster_px=5))

@@ -1,4 +1,7 @@
-"""``fbnav map info MAP [--json]`` and ``fbnav map preview MAP --out PNG [--track RUN.mcap|CSV]``.
+"""``fbnav map info|preview|index``: facts, a picture, and the cached feature index of a map.
+
+``fbnav map info MAP [--json]``, ``fbnav map preview MAP --out PNG [--track RUN.mcap|CSV]`` and
+``fbnav map index MAP [--cache DIR] [--json]`` (:mod:`vision.maps.index`; docs/maps.md).
 
 ``info`` prints the map's extent, corners, per-tile ground resolution, gaps and nodata shares,
 ground elevation (and where it came from), CRS and NED origin (:func:`vision.maps.info.map_info`);
@@ -150,6 +153,24 @@ def add_parser(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None
                       help="draw a 2-sigma ellipse every N track points (default: about 25)")
     prev.add_argument("--no-ellipses", action="store_true", help="draw the track without ellipses")
     prev.set_defaults(func=run_preview)
+    idx = msub.add_parser("index", help="build (or check) the cached map feature index used by "
+                                        "the robust matcher's relocalisation")
+    idx.add_argument("map", help="map.csv, four-corner JSON / image, GeoTIFF, or builtin:procedural")
+    idx.add_argument("--cache", metavar="DIR", help="index folder (default: the config's "
+                     "vision.feature_cache_dir, else $XDG_CACHE_HOME/fbnav/feature-index)")
+    idx.add_argument("--agl", type=float, nargs="+", default=[40.0, 100.0], metavar="M",
+                     help="flight heights above ground whose grid levels are indexed (default "
+                          "40 100; each adds its registration and relocalisation level)")
+    idx.add_argument("--levels", type=int, nargs="+", metavar="K",
+                     help="index exactly these grid levels (gsd = map gsd x sqrt(2)^K) instead")
+    idx.add_argument("--camera", help="camera TOML (default: the benchmark camera)")
+    idx.add_argument("--config", help="run configuration TOML (extraction settings)")
+    idx.add_argument("--rebuild", action="store_true", help="discard an existing index first")
+    idx.add_argument("--measure-reloc", type=int, metavar="N", default=0,
+                     help="also time N relocalisations over the whole map without and with "
+                          "the index (simulated frames at the first --agl; thread CPU ms)")
+    idx.add_argument("--json", action="store_true", help="print JSON instead of text")
+    idx.set_defaults(func=run_index)
 
 
 def run_info(args: argparse.Namespace) -> int:
@@ -179,4 +200,64 @@ def run_preview(args: argparse.Namespace) -> int:
         raise InputError(f"{out}: cannot write the preview image")
     what = "" if track is None else f", track of {len(track.t_s)} points from {track.source}"
     print(f"wrote {out} ({img.shape[1]}x{img.shape[0]} px{what})")
+    return 0
+
+
+def run_index(args: argparse.Namespace) -> int:
+    import time
+
+    from logs.commands.config_cmd import load_config_file  # noqa: PLC0415
+    from vision.camera import CameraModel, load_camera  # noqa: PLC0415
+    from vision.localize.robust import RobustLocalizer  # noqa: PLC0415
+    from vision.maps.index import index_path, map_key, open_index  # noqa: PLC0415
+
+    config = load_config_file(args.config)
+    cfg = config.vision
+    if cfg.detector != "orb" and cfg.detector != "sift":
+        raise InputError(f"map index: unknown detector {cfg.detector!r}")
+    for h in args.agl:
+        if not (h > 0 and h < 100_000):
+            raise InputError(f"map index: --agl {h} m must be positive")
+    geo_map = _load(args.map, None)
+    camera = load_camera(args.camera) if args.camera else CameraModel.default()
+    cache = args.cache or cfg.feature_cache_dir or None
+    import dataclasses  # noqa: PLC0415
+
+    probe = RobustLocalizer(geo_map, camera, dataclasses.replace(cfg, feature_index="off"))
+    if args.levels:
+        if any(k < 0 or k > 30 for k in args.levels):
+            raise InputError(f"map index: --levels {args.levels} must be in 0..30")
+        levels = sorted(set(args.levels))
+    else:
+        levels = sorted({lv for h in args.agl for lv in probe.levels_for(h)})
+    params = probe.extraction_params
+    path = index_path(geo_map, map_key(geo_map, params), cache)
+    if args.rebuild and path.exists():
+        path.unlink()
+    t0 = time.perf_counter()
+    index = open_index(geo_map, params, cache, levels, build=True)
+    assert index is not None
+    summary = index.summary()
+    summary["map"] = geo_map.source or geo_map.name
+    summary["requested_levels"] = levels
+    summary["seconds"] = time.perf_counter() - t0
+    summary["size_bytes"] = path.stat().st_size if path.exists() else None
+    if args.measure_reloc:
+        from vision.localize.bench import bench_reloc  # noqa: PLC0415
+
+        summary["relocalisation"] = bench_reloc(geo_map, camera, index, args.measure_reloc,
+                                                height_agl_m=args.agl[0], config=cfg)
+    if args.json:
+        print(json.dumps(summary, indent=2, allow_nan=False))
+        return 0
+    print(f"feature index of {summary['map']}: {summary['path']}")
+    print(f"  key {index.key[:24]}, {summary['size_bytes'] or 0} bytes, {summary['seconds']:.1f} s")
+    for lv in summary["levels"]:
+        print(f"  level {lv['level']} (gsd {geo_map.gsd_m * 2 ** (lv['level'] / 2):.2f} m): "
+              f"{lv['cells']} cells, {lv['keypoints']} keypoints")
+    if args.measure_reloc:
+        for name, rec in summary["relocalisation"].items():
+            if isinstance(rec, dict):
+                print(f"  relocalisation {name}: first {rec['first_ms']:.0f} ms, warm median "
+                      f"{rec['warm_median_ms'] or 0:.0f} ms, fix rate {rec['fix_rate']:.2f}")
     return 0

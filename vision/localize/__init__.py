@@ -9,10 +9,11 @@ Import the concrete modules directly; this package module stays import-light.
 """
 
 from vision.localize.features import frame_sharpness
-from vision.localize.robust import Registration, RobustLocalizer, result_as_dict
+from vision.localize.robust import Correspondences, Registration, RobustLocalizer, result_as_dict
 from vision.localize.solve import PoseSolution, attitude_jacobian, inflate, solve_pose
 
 __all__ = [
+    "Correspondences",
     "PoseSolution",
     "Registration",
     "RobustLocalizer",

@@ -47,7 +47,10 @@ class DetectorSpec:
     """Detector settings shared by the camera view and the map grid (so scales agree).
 
     ``kind`` "orb" or "sift"; ``n_levels`` ORB pyramid levels (factor ``scale_factor``);
-    ``fast_threshold`` ORB's FAST threshold (grey levels).
+    ``fast_threshold`` ORB's FAST threshold (grey levels); ``score`` how ORB ranks its FAST
+    corners, ``"harris"`` (OpenCV's default) or ``"fast"`` (the FAST score: measured on the
+    simulated benchmark, better-localised keypoints: fix error 0.44 -> 0.34 m, and skips the
+    Harris pass).
 
     Measured: OpenCV 5.1's ORB reports level-1 keypoints about (-0.15, -0.26) px (x, y, level-0
     pixels) off the pixel-centre convention (found as a 0.25 m fix bias on the 'same' appearance
@@ -62,10 +65,13 @@ class DetectorSpec:
     n_levels: int = 1
     scale_factor: float = 1.2
     fast_threshold: int = 6
+    score: str = "harris"
 
     def __post_init__(self) -> None:
         if self.kind not in DETECTORS:
             raise InputError(f"detector {self.kind!r} is not one of {', '.join(DETECTORS)}")
+        if self.score not in ("harris", "fast"):
+            raise InputError(f"detector: ORB score {self.score!r} is not harris or fast")
         if not 1 <= self.n_levels <= 12 or not 1.05 <= self.scale_factor <= 2.0:
             raise InputError(f"detector: n_levels {self.n_levels} / scale_factor "
                              f"{self.scale_factor} out of range")
@@ -86,8 +92,10 @@ class DetectorSpec:
         """A fresh OpenCV detector for at most ``max_features`` keypoints."""
         n = max(int(max_features), 1)
         if self.kind == "orb":
+            score = cv2.ORB_HARRIS_SCORE if self.score == "harris" else cv2.ORB_FAST_SCORE
             return cv2.ORB_create(nfeatures=n, scaleFactor=self.scale_factor,
-                                  nlevels=self.n_levels, fastThreshold=self.fast_threshold)
+                                  nlevels=self.n_levels, fastThreshold=self.fast_threshold,
+                                  scoreType=score)
         return cv2.SIFT_create(nfeatures=n)
 
 
@@ -129,10 +137,14 @@ def detect(spec: DetectorSpec, detector: cv2.Feature2D, gray: NDArray[np.uint8],
     kps, desc = detector.detectAndCompute(gray, mask)
     if not kps or desc is None:
         return Features(np.zeros((0, 2)), np.zeros(0), _empty_descriptors(spec), np.zeros(0))
-    xy = np.array([k.pt for k in kps], dtype=float)
-    size = np.array([k.size for k in kps], dtype=float)
-    response = np.array([k.response for k in kps], dtype=float)
-    scale = np.maximum(size / _NOMINAL_SIZE_PX[spec.kind], 1.0)
+    n = len(kps)
+    xy = np.asarray(cv2.KeyPoint_convert(kps), dtype=float).reshape(n, 2)
+    response = np.fromiter((k.response for k in kps), float, n)
+    if spec.kind == "orb" and spec.n_levels == 1:
+        scale = np.ones(n)  # every level-0 ORB keypoint has size patchSize = 31 px
+    else:
+        size = np.fromiter((k.size for k in kps), float, n)
+        scale = np.maximum(size / _NOMINAL_SIZE_PX[spec.kind], 1.0)
     if spec.kind == "sift":
         # OpenCV's SIFT reports an octave-o keypoint at pt_o * 2^o (octave -1 is the 2x upsampled
         # image); the octave-o pixel centre pt_o sits at (pt_o + 0.5) 2^o - 0.5 in input pixels.
@@ -180,6 +192,17 @@ class MapFeatureGrid:
     @property
     def cells_computed(self) -> int:
         return len(self._cells)
+
+    def computed_cells(self) -> dict[tuple[int, int], GroundFeatures]:
+        """The cells computed so far (a copy of the mapping; the features are shared, read-only)."""
+        return dict(self._cells)
+
+    def adopt(self, cells: dict[tuple[int, int], GroundFeatures]) -> int:
+        """Take precomputed cells (from :class:`vision.maps.index.FeatureIndex`, extracted with
+        the same spec, gsd, budget, cell size and erosion); returns how many were new."""
+        new = {k: v for k, v in cells.items() if k not in self._cells}
+        self._cells.update(new)
+        return len(new)
 
     def _cell(self, ci: int, cj: int) -> GroundFeatures:
         got = self._cells.get((ci, cj))
@@ -321,7 +344,7 @@ def match_gated(query_ne: FloatArray, query_desc: NDArray[np.generic], radius_m:
     i_lo, i_hi = np.searchsorted(tn, n_lo, "left"), np.searchsorted(tn, n_hi, "right")
     q_desc = query_desc[order]
     dtype = cv2.CV_32S if norm == cv2.NORM_HAMMING else cv2.CV_32F
-    out_q, out_t, out_d = [], [], []
+    q_parts, t_parts, d_parts = [], [], []
     for b in range(len(starts)):
         lo, hi = int(i_lo[b]), int(i_hi[b])
         if hi - lo < 2:
@@ -333,16 +356,15 @@ def match_gated(query_ne: FloatArray, query_desc: NDArray[np.generic], radius_m:
         sel += lo
         s0, s1 = int(starts[b]), int(ends[b])
         d, idx = cv2.batchDistance(q_desc[s0:s1], t_desc[sel], dtype, normType=norm, K=2)
-        ok = d[:, 0] < ratio * d[:, 1]
-        if ok.any():
-            out_q.append(np.flatnonzero(ok) + s0)
-            out_t.append(sel[idx[ok, 0]])
-            out_d.append(d[ok, 0])
-    if not out_q:
+        q_parts.append(np.arange(s0, s1))
+        t_parts.append(sel[idx[:, 0]])
+        d_parts.append(d)
+    if not q_parts:
         return empty
-    qi = np.concatenate(out_q)
-    return Matches(order[qi], t_order[np.concatenate(out_t)],
-                   np.concatenate(out_d).astype(float))
+    d = np.concatenate(d_parts)  # the ratio test once over all buckets (fewer numpy calls)
+    ok = d[:, 0] < ratio * d[:, 1]
+    qi = np.concatenate(q_parts)[ok]
+    return Matches(order[qi], t_order[np.concatenate(t_parts)[ok]], d[ok, 0].astype(float))
 
 
 def match_annulus(query_rho_m: FloatArray, query_desc: NDArray[np.generic], train: GroundFeatures,

@@ -36,24 +36,35 @@ One frame:
 8. **Reject** with a reason: too few matches/inliers, degenerate inlier spread, a solution outside
    the search region (``INCONSISTENT``); a failing blurred frame is ``FEATURELESS``.
 
-Relocalisation (``prior.relocalise``): the ``search_sigma`` box of the prior clipped to the map
-(the whole map when lost) at a ``sqrt(2)`` coarser level, tiled by at most ``max_reloc_windows``
-window centres; each window matches the ``reloc_features`` strongest camera features against
-the map features in an annulus at their range from the window centre (any rotation), verified
-by a similarity; the best three windows seed ordinary registrations with a tight prior.
+Relocalisation (``prior.relocalise``, :mod:`vision.localize.reloc`): the ``search_sigma`` box
+of the prior clipped to the map (the whole map when lost) at a ``sqrt(2)`` coarser level, tiled by
+at most ``max_reloc_windows`` window centres; each window matches the ``reloc_features``
+strongest camera features against the map features in an annulus at their range from the window
+centre (any rotation; by default among each feature's ``reloc_candidates`` nearest descriptors
+over the whole box), verified by a similarity; the best three windows seed ordinary
+registrations with a tight prior. A map feature index (``fbnav map index``,
+:mod:`vision.maps.index`) pre-fills the grids so the first lost frame extracts nothing.
+
+Every setting is a :class:`fusion.config.VisionConfig` field. :meth:`RobustLocalizer.
+correspondences` returns the inlier pixel <-> ground pairs of a registration (calibration).
 
 Measured (shared 2-core VM, ``cv2.setNumThreads(1)``, 640×480, simcam ``perturbed``, unseen
-seeds, 120 frames on the procedural map): fix rate 100 %, mean error 0.42 m, 50/95/99 % ellipse
-coverage 0.55/0.97/0.99 (0.43/0.93/0.98 with 1.5× the claimed attitude/height errors); with
-``refine_attitude=False`` 4.5 m and 0.45/0.96/1.00 (0.31/0.69/0.85 at 1.5×). On the real Turku
-tiles (2 × 40 frames) fix rate 92-98 %, mean 0.6-0.8 m, 95 % coverage 0.87-0.95. ``hard``: mean
-1.1 m, 95 % coverage 0.86 (overconfident: correlated scene errors are not modelled). Thread CPU
-per warm frame: median 33 ms, p99 39 ms (rectify+ORB ~13, match ~10, MSAC ~1, solve ~6; 1000
-features: 27 / 33 ms): the 10 ms target is not met on this machine.
+seeds, 120 frames on the procedural map, session 1): fix rate 100 %, mean error 0.42 m, 50/95/99 %
+ellipse coverage 0.55/0.97/0.99 (0.43/0.93/0.98 with 1.5× the claimed attitude/height errors);
+with ``refine_attitude=False`` 4.5 m and 0.45/0.96/1.00 (0.31/0.69/0.85 at 1.5×). On the real
+Turku tiles (2 × 40 frames) fix rate 92-98 %, mean 0.6-0.8 m, 95 % coverage 0.87-0.95. ``hard``:
+mean 1.1 m, 95 % coverage 0.86 (overconfident: correlated scene errors are not modelled). Speed
+(``fbnav bench vision``, thread CPU per warm frame, session 2, loaded VM): 31 ms with the session-1
+settings (1500 Harris-ranked ORB features) -> 25 ms with 1000 FAST-ranked features (map density
+held by ``map_features_per_cell``), mean error 0.45 -> 0.38 m; on ``alfa_turku_perturbed``
+open-loop fix rate 0.93 -> 0.94, mean error 0.58 -> 0.46 m. Of the 25 ms: ORB ~6-7,
+rectification + footprint ~3-4, matching ~7 (bucketed ``batchDistance``; most of it per-bucket
+Python overhead), MSAC ~1, solve ~4 (numpy call overhead at N ~ 200). The 10 ms target is not met.
 """
 
 from __future__ import annotations
 
+import dataclasses
 import math
 import time
 from dataclasses import dataclass, field
@@ -82,7 +93,6 @@ from vision.localize.features import (
     detect,
     frame_sharpness,
     look_azimuth,
-    match_annulus,
     match_gated,
     rectify_gray,
 )
@@ -99,6 +109,14 @@ from vision.localize.solve import (
     solve_pose,
 )
 from vision.maps.base import Coverage, GeoMap
+from vision.maps.index import (
+    ExtractionParams,
+    FeatureIndex,
+    build_levels,
+    may_have_index,
+    open_index,
+    save_quietly,
+)
 
 FloatArray = NDArray[np.float64]
 _EMPTY = Matches(np.zeros(0, np.intp), np.zeros(0, np.intp), np.zeros(0))
@@ -119,6 +137,22 @@ class Registration:
     similarity: Similarity
     solution: PoseSolution
     timing_ms: dict[str, float] = field(default_factory=dict)
+
+
+@dataclass(frozen=True, slots=True, eq=False)
+class Correspondences:
+    """The inlier correspondences of one registration (for camera calibration).
+
+    ``uv_px`` (K, 2) pixels in the **original (distorted)** camera image (OpenCV convention,
+    origin at the centre of the top-left pixel); ``ground_ne_m`` (K, 2) the ground points
+    (north, east metres in the map's NED frame, on the flat ground) of the matched map features;
+    ``result`` the fix (or no-fix) the same call produced. Empty (0, 2) arrays unless ``result``
+    is a :class:`~fusion.types.VisionFix`.
+    """
+
+    uv_px: FloatArray
+    ground_ne_m: FloatArray
+    result: VisionFix | NoFix
 
 
 class _Reject(Exception):  # noqa: N818 (internal control flow, never escapes locate)
@@ -180,50 +214,56 @@ class _View:
 class RobustLocalizer:
     """ORB/SIFT registration of a frame against the map with an honest 3×3 covariance.
 
-    Parameters beyond :class:`fusion.config.VisionConfig` (documented defaults, candidates for
-    the config): ``max_raster_px`` pixel budget of the rectified view's box; ``min_valid_overlap``
-    share of the prior footprint on valid imagery; ``min_keypoints`` (default
-    ``max(3 min_inliers, 40)``); ``map_density`` map features per camera feature per area;
-    ``orb_levels``; ``fast_threshold``; ``refine_attitude`` (solve roll/pitch/height with priors);
-    ``scale_by_residuals`` (a-posteriori variance factor); ``coarse_features`` (first matching
-    stage); ``min_sharpness`` (blur diagnosis); ``max_reloc_windows``, ``reloc_features``;
-    ``seed`` of the MSAC generator (re-seeded per frame from its time: reproducible).
-    ``sensors`` is kept for the navigator's interface: the covariance uses the prior's
-    ``sigma_*`` fields, which the navigator fills from it.
+    Every setting is a :class:`fusion.config.VisionConfig` field (settable from TOML, shown by
+    ``fbnav config show``): ``max_raster_px``, ``min_valid_overlap``, ``min_keypoints`` (0:
+    ``max(3 min_inliers, 40)``), ``map_features_per_cell``, ``orb_levels``, ``fast_threshold``,
+    ``orb_score``, ``refine_attitude``, ``scale_by_residuals``, ``coarse_features``,
+    ``min_sharpness``, ``max_reloc_windows``, ``reloc_features``, ``reloc_candidates``,
+    ``feature_index``, ``feature_cache_dir``. Keyword
+    ``overrides`` replace single config fields (``RobustLocalizer(m, cam, refine_attitude=False)``).
+    ``seed`` seeds the MSAC generator (re-seeded per frame from its time: reproducible).
+    ``index`` (a :class:`vision.maps.index.FeatureIndex`) pre-fills the map feature grids from a
+    cached index; without it the config's ``feature_index`` mode decides whether one is looked up
+    in ``feature_cache_dir``. ``sensors`` is kept for the navigator's interface: the covariance
+    uses the prior's ``sigma_*`` fields, which the navigator fills from it.
     """
 
     name = "robust"
 
     def __init__(self, geo_map: GeoMap, camera: CameraModel, config: VisionConfig | None = None,
-                 sensors: SensorConfig | None = None, *, max_raster_px: int = 200_000,
-                 min_valid_overlap: float = 0.3, min_keypoints: int | None = None,
-                 map_density: float = 1.0, orb_levels: int = 1, fast_threshold: int = 6,
-                 refine_attitude: bool = True, scale_by_residuals: bool = True,
-                 coarse_features: int = 400, min_sharpness: float = 0.006,
-                 max_reloc_windows: int = 64, reloc_features: int = 400, seed: int = 0) -> None:
+                 sensors: SensorConfig | None = None, *, seed: int = 0,
+                 index: FeatureIndex | None = None, **overrides: Any) -> None:
         if not isinstance(geo_map, GeoMap) or not isinstance(camera, CameraModel):
             raise InputError("robust localiser: needs a GeoMap and a CameraModel")
-        if not 10_000 <= max_raster_px <= 20_000_000:
-            raise InputError(f"robust localiser: max_raster_px {max_raster_px} out of range")
-        if not (0.0 <= min_valid_overlap <= 1.0 and map_density > 0 and max_reloc_windows >= 1):
-            raise InputError("robust localiser: need min_valid_overlap in [0, 1], map_density > 0, "
-                             "max_reloc_windows >= 1")
-        self.geo_map, self.camera = geo_map, camera
-        self.config = cfg = VisionConfig() if config is None else config
+        cfg = VisionConfig() if config is None else config
+        if overrides:
+            unknown = sorted(set(overrides) - {f.name for f in dataclasses.fields(VisionConfig)})
+            if unknown:
+                raise InputError(f"robust localiser: unknown setting(s) {', '.join(unknown)}")
+            cfg = dataclasses.replace(cfg, **overrides)
+        if not 10_000 <= cfg.max_raster_px <= 20_000_000:
+            raise InputError(f"robust localiser: max_raster_px {cfg.max_raster_px} out of range")
+        if not (0.0 <= cfg.min_valid_overlap <= 1.0 and cfg.map_features_per_cell >= 1
+                and cfg.max_reloc_windows >= 1 and cfg.reloc_features >= 1):
+            raise InputError("robust localiser: need min_valid_overlap in [0, 1], "
+                             "map_features_per_cell, max_reloc_windows, reloc_features >= 1")
+        self.geo_map, self.camera, self.config = geo_map, camera, cfg
         self.sensors = SensorConfig() if sensors is None else sensors
-        self.spec = DetectorSpec(cfg.detector, n_levels=orb_levels, fast_threshold=fast_threshold)
-        self.max_raster_px, self.min_valid_overlap = int(max_raster_px), float(min_valid_overlap)
-        self.min_keypoints = max(3 * cfg.min_inliers, 40) if min_keypoints is None else min_keypoints
-        self.map_density, self.refine_attitude = float(map_density), bool(refine_attitude)
-        self.scale_by_residuals, self.coarse_features = bool(scale_by_residuals), coarse_features
-        self.min_sharpness, self.seed = float(min_sharpness), int(seed)
-        self.max_reloc_windows, self.reloc_features = int(max_reloc_windows), int(reloc_features)
+        self.spec = DetectorSpec(cfg.detector, n_levels=cfg.orb_levels,
+                                 fast_threshold=cfg.fast_threshold, score=cfg.orb_score)
+        self.max_raster_px, self.min_valid_overlap = cfg.max_raster_px, cfg.min_valid_overlap
+        self.min_keypoints = cfg.min_keypoints or max(3 * cfg.min_inliers, 40)
+        self.refine_attitude, self.scale_by_residuals = cfg.refine_attitude, cfg.scale_by_residuals
+        self.coarse_features, self.min_sharpness = cfg.coarse_features, cfg.min_sharpness
+        self.max_reloc_windows, self.reloc_features = cfg.max_reloc_windows, cfg.reloc_features
+        self.seed = int(seed)
         #: bucket sizes (m) of the wide and the guided matching stage, measured best on the VM
         #: (~50-100 us of numpy per bucket against ~12 ns per descriptor pair)
         self.bucket_m = (64.0, 48.0)
         self._map_gsd_m = geo_map.gsd_m
         self._grids: dict[int, MapFeatureGrid] = {}
         self._detector = self.spec.create(cfg.max_features)
+        self.index = index if index is not None else _lookup_index(self)
         self.last: Registration | None = None
 
     # ------------------------------------------------------------------------------ public API
@@ -237,7 +277,12 @@ class RobustLocalizer:
         gray: NDArray[np.uint8] | None = None
         try:
             gray = self._read_frame(frame)
-            fix = (self._relocalise if prior.relocalise else self._register)(gray, prior, t_s)
+            if prior.relocalise:
+                from vision.localize.reloc import relocalise  # noqa: PLC0415 (cycle)
+
+                fix = relocalise(self, gray, prior, t_s)
+            else:
+                fix = self._register(gray, prior, t_s)
         except _Reject as rej:
             if rej.reason == NoFixReason.TOO_FEW_INLIERS and gray is not None:
                 sharp = frame_sharpness(gray)
@@ -250,6 +295,39 @@ class RobustLocalizer:
         return VisionFix(fix.t_s, fix.north_m, fix.east_m, fix.covariance, fix.yaw_rad,
                          FixQuality(q.inliers, q.matches, q.inlier_ratio, q.reprojection_rms_px,
                                     q.valid_overlap, _lap(t0), self.name))
+
+    def correspondences(self, frame: CameraFrame, prior: LocalizerPrior) -> Correspondences:
+        """Locate ``frame`` (as :meth:`locate`) and return the final inliers' pixel <-> ground
+        pairs with the result; no extra cost beyond the registration."""
+        result = self.locate(frame, prior)
+        reg = self.last
+        if not isinstance(result, VisionFix) or reg is None:
+            return Correspondences(np.zeros((0, 2)), np.zeros((0, 2)), result)
+        return Correspondences(reg.uv_px[reg.inliers].copy(), reg.ground_ne_m[reg.inliers].copy(),
+                               result)
+
+    @property
+    def extraction_params(self) -> ExtractionParams:
+        """The map-grid extraction parameters (the feature index key's part from the config)."""
+        s = self.spec
+        return ExtractionParams(s.kind, s.n_levels, s.scale_factor, s.fast_threshold,
+                                self.config.map_features_per_cell, score=s.score)
+
+    def levels_for(self, height_agl_m: float, roll_rad: float = 0.0,
+                   pitch_rad: float = 0.0) -> tuple[int, int]:
+        """Grid levels ``(registration, relocalisation)`` a frame at this height and attitude
+        uses (yaw does not matter); what ``fbnav map index`` builds by default."""
+        cfg, cam = self.config, self.camera
+        R = nav_R_body_from_euler(roll_rad, pitch_rad, 0.0)
+        poly = footprint_polygon(cam, R, (0.0, 0.0), height_agl_m, cfg.max_slant_range_m,
+                                 cfg.min_depression_deg)
+        if len(poly) < 3:
+            raise InputError(f"robust localiser: no ground in view at {height_agl_m} m")
+        up = look_azimuth((R @ cam.body_R_cam)[:, 2], 0.0)
+        g = max(_median_footprint_m(cam, R, height_agl_m, cfg),
+                math.sqrt(box_area_m2(poly, up) / self.max_raster_px))
+        level = self._level_for(g)
+        return level, level + 1
 
     def precompute(self, box: tuple[float, float, float, float] | None = None,
                    gsd_m: float | None = None) -> int:
@@ -288,11 +366,16 @@ class RobustLocalizer:
     def _grid(self, level: int) -> MapFeatureGrid:
         grid = self._grids.get(level)
         if grid is None:
-            # camera features per raster px at the typical valid share (~45 %) of the raster box
-            density = self.config.max_features / (0.45 * self.max_raster_px)
-            per_cell = max(int(round(self.map_density * density * 256 * 256)), 50)
             grid = MapFeatureGrid(self.geo_map, self.spec, self._map_gsd_m * 2.0 ** (level / 2.0),
-                                  per_cell)
+                                  self.config.map_features_per_cell)
+            index = self.index
+            if index is not None and self.config.feature_index == "require" \
+                    and level not in index.levels and index.params == self.extraction_params:
+                build_levels(self.geo_map, index.params, [level], index)
+                if index.path is not None:
+                    save_quietly(index, index.path)
+            if index is not None:
+                index.fill(grid)
             self._grids[level] = grid
         return grid
 
@@ -418,7 +501,7 @@ class RobustLocalizer:
             try:
                 sol = solve_pose(cam, uv[inl], ground[inl], prior.roll_rad, prior.pitch_rad, h,
                                  x0, S[inl], scale_by_residuals=self.scale_by_residuals,
-                                 tol_m=1e-4, attitude_sigmas=sig_a if refine else None)
+                                 tol_m=1e-3, attitude_sigmas=sig_a if refine else None)
             except InputError as exc:
                 raise _Reject(NoFixReason.DEGENERATE_GEOMETRY, str(exc), **base) from None
             x0 = sol.x
@@ -474,60 +557,20 @@ class RobustLocalizer:
                           valid_overlap=overlap)
         return overlap
 
-    # ------------------------------------------------------------------------------ relocalise
-    def _relocalise(self, gray: NDArray[np.uint8], prior: LocalizerPrior, t_s: float) -> VisionFix:
-        cfg, h = self.config, prior.height_agl_m
-        v = self._view(gray, prior, 1)
-        g, ne = v.grid.gsd_m, np.array([prior.north_m, prior.east_m])
-        top = np.argsort(-v.feats.response)[: self.reloc_features]
-        rel, rho, desc = v.ne[top] - ne, v.rho[top], v.feats.descriptors[top]
-        r_fp = float(np.hypot(*(v.poly - ne).T).max())
-        half = cfg.search_sigma * math.sqrt(float(np.linalg.eigvalsh(prior.covariance_ne).max()))
-        b = self.geo_map.bounds_ne
-        box = (max(b[0], ne[0] - half), min(b[1], ne[0] + half), max(b[2], ne[1] - half),
-               min(b[3], ne[1] + half))
-        if box[0] >= box[1] or box[2] >= box[3]:
-            raise _Reject(NoFixReason.OFF_MAP, "the relocalisation region misses the map")
-        step = max(30.0, math.sqrt((box[1] - box[0]) * (box[3] - box[2]) / self.max_reloc_windows))
-        centres = np.array([(n, e) for n in np.arange(box[0] + step / 2, box[1] + step / 2, step)
-                            for e in np.arange(box[2] + step / 2, box[3] + step / 2, step)])
-        centres = centres[np.argsort(np.hypot(*(centres - ne).T))][: self.max_reloc_windows]
-        m = _Margins.of(prior, cfg.search_sigma)
-        delta = step * math.sqrt(0.5) + 0.05 * r_fp + m.att_rad * (h * h + r_fp**2) / h + 5.0
-        tau = cfg.ransac_threshold_px * 2.0 * g + 0.5 * m.att_1sigma_rad * (h * h + rho**2) / h
-        need = max(6, cfg.min_inliers // 2)  # a window only proposes; the registration verifies
-        found: list[tuple[int, float, float, float]] = []
-        for c in centres:
-            reach = r_fp + delta
-            map_f = v.grid.features_in_box(c[0] - reach, c[0] + reach, c[1] - reach, c[1] + reach)
-            mt = _EMPTY if len(map_f) < need else match_annulus(
-                rho, desc, map_f, c, delta, self.spec.norm, cfg.ratio_test, 20.0)
-            if len(mt) < need:
-                continue
-            rng = np.random.default_rng(np.random.SeedSequence([self.seed, len(mt), 7]))
-            sim = ransac_similarity(rel[mt.query] + c, map_f.ne_m[mt.train], tau[mt.query], rng,
-                                    (m.scale_lo, m.scale_hi), min_separation_m=5 * g)
-            if sim is not None and np.count_nonzero(sim.inliers) >= need:
-                nadir = sim.apply(c[None, :])[0]
-                found.append((int(np.count_nonzero(sim.inliers)), float(nadir[0]),
-                              float(nadir[1]), sim.angle_rad))
-        if not found:
-            raise _Reject(NoFixReason.TOO_FEW_INLIERS, f"relocalisation found no window with "
-                          f"{need} inliers ({len(centres)} windows)")
-        last = _Reject(NoFixReason.TOO_FEW_INLIERS, "relocalisation failed")
-        for _, fn, fe, angle in sorted(found, reverse=True)[:3]:
-            seed_prior = LocalizerPrior(
-                prior.t_s, fn, fe, np.eye(2) * (4.0 * g + 5.0) ** 2, prior.roll_rad,
-                prior.pitch_rad, wrap_pi(prior.yaw_rad + angle), h, prior.sigma_roll_rad,
-                prior.sigma_pitch_rad, math.radians(3.0), prior.sigma_height_m)
-            try:
-                return self._register(gray, seed_prior, t_s, wide=True)
-            except _Reject as rej:
-                last = rej
-        raise last
-
-
 # ----------------------------------------------------------------------------------------- helpers
+
+
+def _lookup_index(loc: RobustLocalizer) -> FeatureIndex | None:
+    """The cached feature index the config asks for (``feature_index``: auto / require / off)."""
+    cfg = loc.config
+    cache = cfg.feature_cache_dir or None
+    if cfg.feature_index == "off":
+        return None
+    if cfg.feature_index == "auto":
+        if not may_have_index(loc.geo_map, cache):  # no file named after the map: skip hashing
+            return None
+        return open_index(loc.geo_map, loc.extraction_params, cache)
+    return open_index(loc.geo_map, loc.extraction_params, cache, build=True)
 
 
 def _lap(t: float) -> float:

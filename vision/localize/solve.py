@@ -212,10 +212,19 @@ def _whitener(S: FloatArray) -> FloatArray:
 
 def _apply_lower(L: FloatArray, v: FloatArray) -> FloatArray:
     """``L_i @ v_i`` for lower-triangular 2×2 ``L`` (N, 2, 2) and ``v`` (N, 2) or (N, 2, K)."""
+    return _apply_lower_cols(L[:, 0, 0], L[:, 1, 0], L[:, 1, 1], v)
+
+
+def _apply_lower_cols(a: FloatArray, b: FloatArray, c: FloatArray, v: FloatArray) -> FloatArray:
+    """:func:`_apply_lower` with the factor given by its columns ``a = L00, b = L10, c = L11``."""
+    out = np.empty(v.shape)
     if v.ndim == 2:
-        return np.stack([L[:, 0, 0] * v[:, 0], L[:, 1, 0] * v[:, 0] + L[:, 1, 1] * v[:, 1]], axis=1)
-    a, b, c = L[:, 0, 0, None], L[:, 1, 0, None], L[:, 1, 1, None]
-    return np.stack([a * v[:, 0], b * v[:, 0] + c * v[:, 1]], axis=1)
+        out[:, 0] = a * v[:, 0]
+        out[:, 1] = b * v[:, 0] + c * v[:, 1]
+        return out
+    out[:, 0] = a[:, None] * v[:, 0]
+    out[:, 1] = b[:, None] * v[:, 0] + c[:, None] * v[:, 1]
+    return out
 
 
 def solve_pose(
@@ -259,6 +268,9 @@ def solve_pose(
         prior_w = np.zeros(0)
     P = len(x)
     L = _whitener(S)
+    la, lb, lc = L[:, 0, 0].copy(), L[:, 1, 0].copy(), L[:, 1, 1].copy()
+    n2 = 2 * len(uv)
+    prior_J = np.hstack([np.zeros((3, 3)), np.diag(prior_w)]) if full else np.zeros((0, P))
 
     def evaluate(xv: FloatArray, with_jacobian: bool) -> tuple[
             float, FloatArray, FloatArray, FloatArray, FloatArray, NDArray[np.bool_]]:
@@ -266,16 +278,24 @@ def solve_pose(
         proj, depth, J = project_with_jacobian(camera, xv[:3], a[0], a[1], a[2], g, full,
                                                with_jacobian)
         ok = depth > _MIN_DEPTH_M
-        rw = _apply_lower(L, np.where(ok[:, None], proj - uv, 0.0))
-        r_all = rw.reshape(-1)
+        diff = proj - uv
+        if not ok.all():
+            diff[~ok] = 0.0
+        rw = _apply_lower_cols(la, lb, lc, diff)
+        r_all = np.empty(n2 + len(prior_w))
+        r_all[:n2] = rw.reshape(-1)
         if full:
-            r_all = np.concatenate([r_all, (xv[3:] - a0) * prior_w])
+            r_all[n2:] = (xv[3:] - a0) * prior_w
         if not with_jacobian:
             return float(r_all @ r_all), r_all, np.empty(0), rw, np.empty(0), ok
-        Jw = (_apply_lower(L, J) * ok[:, None, None]).reshape(-1, P)
+        if not ok.all():
+            J[~ok] = 0.0
+        Jw = _apply_lower_cols(la, lb, lc, J).reshape(-1, P)
         J_all = Jw
         if full:
-            J_all = np.concatenate([Jw, np.hstack([np.zeros((3, 3)), np.diag(prior_w)])])
+            J_all = np.empty((n2 + 3, P))
+            J_all[:n2] = Jw
+            J_all[n2:] = prior_J
         return float(r_all @ r_all), r_all, J_all, rw, Jw, ok
 
     cost, r_all, J_all, rw, Jpx, ok = evaluate(x, True)
@@ -286,11 +306,19 @@ def solve_pose(
         accepted, step = False, np.zeros(P)
         for _ in range(12):
             try:
-                step = -np.asarray(np.linalg.solve(H + lam * np.diag(np.diag(H) + 1e-12), grad),
-                                   dtype=float)
+                damped = H.copy()
+                damped.flat[:: P + 1] += lam * (H.flat[:: P + 1] + 1e-12)
+                step = -np.asarray(np.linalg.solve(damped, grad), dtype=float)
             except np.linalg.LinAlgError:
                 lam *= 10.0
                 continue
+            if _small(step, full, tol_m):
+                # converged: take the last (tiny) step without re-evaluating — residuals, chi2
+                # and the information stay those of the previous iterate, a difference of
+                # second order in a step below tol_m (saves one evaluation per solve)
+                x = x + step
+                accepted = True
+                break
             trial = evaluate(x + step, True)  # near the optimum GN steps are almost always taken
             if trial[0] <= cost * (1.0 + 1e-12) + 1e-18:
                 x = x + step
@@ -302,9 +330,7 @@ def solve_pose(
         if not accepted:
             converged = True  # no descent direction left: at the minimum to machine precision
             break
-        metres = np.abs(step[[0, 1, 5]] if full else step[:2])
-        radians = np.abs(step[2:5] if full else step[2:3])
-        if np.all(metres < tol_m) and np.all(radians < 0.01 * tol_m):
+        if _small(step, full, tol_m):
             converged = True
             break
     n_used = int(np.count_nonzero(ok))
@@ -328,6 +354,13 @@ def solve_pose(
                         float(a[1]), float(a[2]), cov_full[:3, :3].copy(), cov_full, res,
                         np.sum(rw * rw, axis=1), ok, rms, chi2, factor, iterations, converged,
                         full)
+
+
+def _small(step: FloatArray, full: bool, tol_m: float) -> bool:
+    """Whether a solve step is below ``tol_m`` metres and ``tol_m / 100`` radians."""
+    metres = np.abs(step[[0, 1, 5]] if full else step[:2])
+    radians = np.abs(step[2:5] if full else step[2:3])
+    return bool(np.all(metres < tol_m) and np.all(radians < 0.01 * tol_m))
 
 
 def attitude_jacobian(
