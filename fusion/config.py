@@ -44,7 +44,7 @@ class VisionConfig:
 
     matcher: str = _f("robust", "registration method", choices=("robust", "paper"))
     detector: str = _f("orb", "feature detector of the robust matcher", choices=("orb", "sift"))
-    max_features: int = _f(1500, "features detected per image", "", min=50, max=20000)
+    max_features: int = _f(1000, "features detected per camera image (the map's density is map_features_per_cell)", "", min=50, max=20000)
     ratio_test: float = _f(0.8, "Lowe ratio for descriptor matches", "", min=0.1, max=1.0)
     ransac_threshold_px: float = _f(3.0, "RANSAC inlier threshold", "px", min=0.1, max=50.0)
     min_inliers: int = _f(12, "fewest inliers that make a fix", "", min=3, max=10000)
@@ -55,6 +55,24 @@ class VisionConfig:
     paper_gaussian_sigma_px: float = _f(3.0, "the paper matcher's 'aggressive' Gaussian", "px", min=0.5, max=20.0)
     paper_canny_t1: float = _f(0.05, "paper Canny low threshold (fraction of max gradient, MATLAB semantics)", "", min=0.0, max=1.0)
     paper_canny_t2: float = _f(0.1, "paper Canny high threshold (fraction of max gradient)", "", min=0.0, max=1.0)
+    max_raster_px: int = _f(200_000, "pixel budget of the robust matcher's rectified camera view (its ground resolution is coarsened until the view's box fits)", "px", min=10_000, max=20_000_000)
+    min_valid_overlap: float = _f(0.3, "fewest share of the prior footprint on valid map imagery for a registration (else OFF_MAP / MAP_GAP)", "", min=0.0, max=1.0)
+    min_keypoints: int = _f(0, "fewest keypoints in the camera view and in the map search region (0: max(3 x min_inliers, 40))", "", min=0, max=100000)
+    map_features_per_cell: int = _f(1092, "map feature-grid keypoints per 256 x 256 px cell (map feature density, independent of max_features; 1092 = the density of a 1500-keypoint camera view)", "", min=50, max=20000)
+    orb_levels: int = _f(1, "ORB pyramid levels (camera view and map grid; 1 avoids OpenCV's level-1 keypoint offset)", "", min=1, max=12)
+    fast_threshold: int = _f(6, "ORB FAST corner threshold", "grey levels", min=1, max=100)
+    orb_score: str = _f("fast", "how ORB ranks its corners (camera view and map grid): fast (FAST score; measured better localised than OpenCV's default harris) or harris", choices=("harris", "fast"))
+    refine_attitude: bool = _f(True, "also solve roll, pitch and height with the AHRS/baro values as Gaussian priors (else: fixed, covariance inflated)")
+    scale_by_residuals: bool = _f(True, "scale the fix covariance by the a-posteriori variance factor when above 1")
+    coarse_features: int = _f(300, "strongest camera features in the wide (prior-gated) matching stage before the guided stage", "", min=20, max=20000)
+    min_sharpness: float = _f(0.006, "frames below this blur measure that fail are reported FEATURELESS (blurred)", "", min=0.0, max=1.0)
+    max_reloc_windows: int = _f(64, "relocalisation: most search windows tiling the search box (the whole map when lost)", "", min=1, max=100000)
+    reloc_features: int = _f(400, "relocalisation: strongest camera features matched per window", "", min=20, max=20000)
+    reloc_candidates: int = _f(12, "relocalisation: nearest map descriptors kept per camera feature over the whole search box, filtered per window (0: match every window exhaustively, ~5x slower)", "", min=0, max=1000)
+    feature_index: str = _f("auto", "map feature index (fbnav map index): auto = use a valid cached index if present, require = build it when missing, off = never", choices=("auto", "require", "off"))
+    feature_cache_dir: str = _f("", "folder of map feature indexes (empty: $XDG_CACHE_HOME/fbnav/feature-index, else ~/.cache/fbnav/feature-index)")
+    dem: str = _f("", "terrain under the map: GeoTIFF DEM (m AMSL) or builtin:slope?.../builtin:hill?...; empty = flat; see docs/terrain.md")
+    slope_check: bool = _f(False, "without a DEM, test accepted fixes for a slope the flat ground model cannot explain and warn once (TerrainSlopeWarning; costs a re-solve per fix; docs/terrain.md)")
 
 
 @dataclass(frozen=True, slots=True)
@@ -78,6 +96,8 @@ class FilterConfig:
     reset_after_rejected_s: float = _f(5.0, "reset to vision after this long of consistently rejected fixes", "s", min=0.5, max=600.0)
     lost_eph_m: float = _f(200.0, "mode LOST (and relocalisation) above this eph", "m", min=1.0, max=100000.0)
     dead_reckoning_after_s: float = _f(3.0, "mode DEAD_RECKONING when no fix was fused for this long", "s", min=0.1, max=600.0)
+    input_correlation_s: float = _f(1.0, "correlation time of the airspeed and AHRS yaw input errors not in the heading-bias state (process noise 2 sigma^2 tau per second; docs/fusion.md)", "s", min=0.01, max=60.0)
+    vision_fix_correlation_s: float = _f(0.0, "correlation time of vision fix errors (overlapping frames, shared attitude error): a fix dt after the previous one has its covariance scaled by coth(dt / 2 tau); 0: fixes independent (docs/fusion.md)", "s", min=0.0, max=600.0)
 
 
 @dataclass(frozen=True, slots=True)

@@ -31,7 +31,10 @@ Those errors are correlated over ``INPUT_CORRELATION_S``; measurements spaced ``
 be fused as if independent, so that part of ``R`` is inflated by ``coth(Δt / 2τ)``
 (:func:`correlated_inflation`), the variance factor under which equally spaced samples of a
 first-order Gauss–Markov error average like independent ones (≈ 2τ/Δt for Δt ≪ τ, → 1 for
-Δt ≫ τ).
+Δt ≫ τ). The vision fixes' own errors are correlated the same way (overlapping frames, a shared
+attitude error): the navigator scales each fix's covariance by ``coth(Δt / 2τ_v)`` with
+``τ_v = config.filter.vision_fix_correlation_s`` (``fix_inflation`` of
+:func:`vision_fix_measurement`; docs/fusion.md).
 """
 
 from __future__ import annotations
@@ -188,6 +191,24 @@ class VelocityMeasurement:
 
 AnyMeasurement = PositionMeasurement | PoseMeasurement | VelocityMeasurement
 
+_NEW = object.__new__
+_PM_SET = tuple(getattr(PositionMeasurement, f).__set__ for f in ("t_s", "source", "z", "R"))
+
+
+def position_measurement(t_s: float, source: str, z: FloatArray, R: FloatArray) -> PositionMeasurement:
+    """``PositionMeasurement(t_s, source, z, R)`` built by setting its slots directly.
+
+    The frozen dataclass ``__init__`` costs about twice as much, a tenth of a filter step
+    (``fbnav bench filter``); ``tests/test_ekf_split.py`` checks both give equal fields.
+    """
+    m = _NEW(PositionMeasurement)
+    st, ss, sz, sr = _PM_SET
+    st(m, t_s)
+    ss(m, source)
+    sz(m, z)
+    sr(m, R)
+    return m
+
 
 def linearise(
     model: MeasurementModel, x: FloatArray, u: ProcessInputs | None
@@ -225,23 +246,28 @@ def input_velocity_covariance(u: ProcessInputs, sensors: SensorConfig) -> FloatA
 
 
 def vision_fix_measurement(
-    fix: VisionFix, ahrs_yaw_rad: float, ahrs_yaw_var_rad2: float = 0.0
+    fix: VisionFix, ahrs_yaw_rad: float, ahrs_yaw_var_rad2: float = 0.0, fix_inflation: float = 1.0
 ) -> PositionMeasurement | PoseMeasurement:
     """The joint N/E/yaw measurement of a fix (3×3 ``R``) or its N/E measurement when yaw is absent.
 
     ``ahrs_yaw_rad`` is the (uncorrected) AHRS yaw at the fix's capture time ``fix.t_s``;
     ``ahrs_yaw_var_rad2`` its error variance (already inflated for correlation), added to the
-    yaw variance of ``R`` because ``h`` is computed from it.
+    yaw variance of ``R`` because ``h`` is computed from it. ``fix_inflation`` (≥ 1) scales the
+    fix's own covariance first: :func:`correlated_inflation` of the interval to the previous fix
+    when fix errors are modelled as correlated (``filter.vision_fix_correlation_s``).
     """
+    if not (math.isfinite(fix_inflation) and fix_inflation >= 1.0):
+        raise InputError(f"vision fix at t={fix.t_s}: covariance inflation {fix_inflation} must be >= 1")
+    cov = fix.covariance if fix_inflation == 1.0 else fix.covariance * fix_inflation
     if fix.yaw_rad is None:
-        z = _frozen_pair(fix.north_m, fix.east_m)
-        return PositionMeasurement(fix.t_s, SOURCE_VISION, z, fix.covariance)
+        return position_measurement(fix.t_s, SOURCE_VISION, _frozen_pair(fix.north_m, fix.east_m),
+                                    cov)
     if not (math.isfinite(ahrs_yaw_rad) and math.isfinite(ahrs_yaw_var_rad2)):
         raise InputError(f"vision fix at t={fix.t_s}: AHRS yaw {ahrs_yaw_rad} is not finite")
     if ahrs_yaw_var_rad2 < 0.0:
         raise InputError(f"vision fix at t={fix.t_s}: negative AHRS yaw variance")
     z = np.array([fix.north_m, fix.east_m, wrap_pi(fix.yaw_rad)])
-    R = np.array(fix.covariance, dtype=float)
+    R = np.array(cov, dtype=float)
     R[2, 2] += ahrs_yaw_var_rad2
     return PoseMeasurement(fix.t_s, SOURCE_VISION, _frozen(z), _frozen(R), float(ahrs_yaw_rad))
 

@@ -265,7 +265,8 @@ class Navigator:
         self.fuse_at_capture_time = fuse_at_capture_time
         self.history_s = float(history_s)
         self.last_localizer_result: VisionFix | NoFix | None = None
-        self._noise = ProcessNoise.from_config(config.sensors)
+        self._tau_s = config.filter.input_correlation_s
+        self._noise = ProcessNoise.from_config(config.sensors, self._tau_s)
         self._held = HeldInputs()
         self._last_t = {"attitude": -math.inf, "air data": -math.inf, "GPS": -math.inf}
         self._last_t["frame"] = -math.inf
@@ -273,6 +274,7 @@ class Navigator:
         self._last_valid_gps_s = -math.inf
         self._last_gps_velocity_s = -math.inf
         self._last_vision_yaw_s = -math.inf
+        self._last_vision_fix_s = -math.inf
         self._main: _Track | None = None
         self._shadow: _Track | None = None
         self._diagnostics: deque[UpdateDiagnostics] = deque(maxlen=DIAGNOSTICS_QUEUE)
@@ -429,7 +431,7 @@ class Navigator:
         if self.fuse_gps_velocity and sample.vel_n_mps is not None:
             _, _, held, _ = self._main.timeline.state_at(sample.t_s)
             assert held.u is not None
-            inflation = correlated_inflation(sample.t_s - self._last_gps_velocity_s)
+            inflation = correlated_inflation(sample.t_s - self._last_gps_velocity_s, self._tau_s)
             input_cov = inflation * input_velocity_covariance(held.u, self.config.sensors)
             velocity = gps_velocity_measurement(sample, input_cov)
             if velocity is not None:
@@ -459,10 +461,15 @@ class Navigator:
         assert att is not None
         yaw_var = 0.0
         if result.yaw_rad is not None:
-            inflation = correlated_inflation(t_fuse - self._last_vision_yaw_s)
+            inflation = correlated_inflation(t_fuse - self._last_vision_yaw_s, self._tau_s)
             yaw_var = inflation * math.radians(self.config.sensors.yaw_sigma_deg) ** 2
             self._last_vision_yaw_s = t_fuse
-        model = vision_fix_measurement(result, att.yaw_rad, yaw_var)
+        fix_inflation = 1.0
+        tau_fix = self.config.filter.vision_fix_correlation_s
+        if tau_fix > 0.0:
+            fix_inflation = correlated_inflation(t_fuse - self._last_vision_fix_s, tau_fix)
+            self._last_vision_fix_s = t_fuse
+        model = vision_fix_measurement(result, att.yaw_rad, yaw_var, fix_inflation)
         if t_fuse != model.t_s:
             model = replace(model, t_s=t_fuse)
         self._diagnostics.extend(self._main.fuse(model))

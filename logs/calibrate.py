@@ -22,7 +22,8 @@ from tqdm import tqdm
 from fusion.config import FbnavConfig
 from fusion.errors import InputError, MissingStreamError
 from fusion.rotations import nav_R_body_from_euler
-from logs.tlog_reader import ATTITUDE, GPS_RAW_INT, VFR_HUD, read_tlog
+from logs.flight_log import read_flight_log
+from logs.tlog_reader import ATTITUDE, GPS_RAW_INT, VFR_HUD
 from logs.video import UnreadableFrame, open_frame_source
 from vision.calibration.correspondences import (
     CorrespondenceExtractor,
@@ -74,7 +75,7 @@ class CalibrationSegment:
 
 def read_track(telemetry: Path, geo_map: GeoMap, config: FbnavConfig) -> NavTrack:
     """The log's attitude, baro height and healthy GPS as a NavTrack in the map's frame."""
-    log = read_tlog(telemetry, require=(ATTITUDE, VFR_HUD, GPS_RAW_INT))
+    log = read_flight_log(telemetry, require=(ATTITUDE, VFR_HUD, GPS_RAW_INT))
     builder = NavTrackBuilder(geo_map.ltp, geo_map.ground_elevation_amsl_m, config.gps)
     for stream in (log.attitude, log.air_data, log.gps):
         for s in stream:

@@ -14,7 +14,8 @@ Figures (:func:`evaluate` keys; ``None`` where there is nothing to compute, neve
 - ``horizontal_error_m`` {mean, median, p95, max}, ``error_slope_mps`` (least-squares slope of the
   error magnitude against time), ``nees_95_coverage`` / ``coverage_50`` / ``coverage_99``
   (fraction of outputs whose truth lies inside their 95 / 50 / 99 % covariance ellipse),
-  ``median_eph_m``, ``duration_s`` — over the ``/nav/solution`` outputs;
+  ``nees_mean`` (mean of ``eᵀ C⁻¹ e``: 2 for a consistent 2-D covariance), ``median_eph_m``,
+  ``duration_s`` — over the ``/nav/solution`` outputs;
 - the same over the part without GPS (``after_gps_lost``, from ``gps_lost_from_s``: the last valid
   GPS fix the navigator was given) when the run went on without GPS for more than a second;
 - ``vision_fix_rate``: frames with a fix / frames that could have one. With a ``footprint_valid``
@@ -25,7 +26,16 @@ Figures (:func:`evaluate` keys; ``None`` where there is nothing to compute, neve
   loop), ``vision_time_ms`` {median, p95} (from ``/timing``), ``vision_fix_error_m`` {mean, median,
   p95, max} and ``vision_nees_95_coverage`` of the fixes alone;
 - ``dead_reckoning_error_m``, ``dead_reckoning_error_slope_mps``,
-  ``dead_reckoning_nees_95_coverage`` when the run recorded the pure dead-reckoning solution.
+  ``dead_reckoning_nees_95_coverage`` when the run recorded the pure dead-reckoning solution;
+- ``estimation_after_gps_lost`` (and ``dead_reckoning_estimation_after_gps_lost``): the wind and
+  heading-bias estimation errors of the solutions after GPS loss, when the truth has the columns
+  for them (a simulator ``truth.csv``): ``wind_error_mps`` {mean, max} of ``|w_est − w_true|``
+  (the truth wind includes the gusts, which no filter state follows), and
+  ``heading_bias_error_deg`` {mean, max} of ``|b_est − b_true|``. The heading-bias truth is the
+  AHRS yaw error the simulator injected: the run's recorded ``/attitude`` yaw minus the truth yaw
+  (``yaw_deg``, interpolated to the attitude times), averaged over a centred
+  ``BIAS_TRUTH_WINDOW_S`` window so the AHRS white noise (which the filter does not estimate)
+  averages out and only the slowly drifting part (the bias) remains.
 """
 
 from __future__ import annotations
@@ -52,6 +62,9 @@ from logs import mcap_io as ch
 
 FloatArray = NDArray[np.float64]
 USABLE_FOOTPRINT = 0.8
+BIAS_TRUTH_WINDOW_S = 10.0
+"""Centred averaging window (s) of the AHRS yaw error that serves as heading-bias truth: 2.5° white
+noise at 10 Hz averages to about 0.25° over it, while a 1°/min random walk changes by ~0.4°."""
 
 
 @dataclass(frozen=True, slots=True, eq=False)
@@ -63,6 +76,10 @@ class Truth:
     lon_deg: FloatArray
     footprint_valid: FloatArray | None
     source: str
+    wind_ne_mps: FloatArray | None = None
+    """(N, 2) truth wind (air-mass velocity, m/s) at ``t_s``, when the truth has it."""
+    yaw_rad: FloatArray | None = None
+    """Truth yaw (rad, unwrapped) at ``t_s``, when the truth has it."""
 
 
 @dataclass(frozen=True, slots=True, eq=False)
@@ -77,7 +94,8 @@ class _Track:
 
 
 def load_truth_csv(path: str | Path) -> Truth:
-    """A ``truth.csv`` (``t_s, lat_deg, lon_deg[, footprint_valid]``); one-line InputError if bad."""
+    """A ``truth.csv`` (``t_s, lat_deg, lon_deg[, footprint_valid, wind_n_mps, wind_e_mps,
+    yaw_deg]``); one-line InputError if bad."""
     p = Path(path)
     try:
         with p.open(newline="") as fh:
@@ -90,11 +108,17 @@ def load_truth_csv(path: str | Path) -> Truth:
         cols = {k: np.array([float(r[k]) for r in rows]) for k in ("t_s", "lat_deg", "lon_deg")}
         fp = (np.array([float(r["footprint_valid"]) for r in rows])
               if "footprint_valid" in rows[0] else None)
+        wind = (np.array([[float(r["wind_n_mps"]), float(r["wind_e_mps"])] for r in rows])
+                if {"wind_n_mps", "wind_e_mps"} <= set(rows[0]) else None)
+        yaw = (np.unwrap(np.radians([float(r["yaw_deg"]) for r in rows]))
+               if "yaw_deg" in rows[0] else None)
     except (TypeError, ValueError):
         raise InputError(f"{p}: truth has a non-numeric value") from None
     if not all(np.all(np.isfinite(v)) for v in cols.values()) or np.any(np.diff(cols["t_s"]) <= 0):
         raise InputError(f"{p}: truth times must be finite and increasing, positions finite")
-    return Truth(cols["t_s"], cols["lat_deg"], cols["lon_deg"], fp, str(p))
+    if any(v is not None and not np.all(np.isfinite(v)) for v in (wind, yaw)):
+        raise InputError(f"{p}: truth wind / yaw columns must be finite")
+    return Truth(cols["t_s"], cols["lat_deg"], cols["lon_deg"], fp, str(p), wind, yaw)
 
 
 def truth_from_gps(mcap_path: str | Path, max_h_acc_m: float | None = None) -> Truth:
@@ -169,10 +193,28 @@ def _track(mcap_path: str | Path, topic: str) -> _Track | None:
     else:
         covs = np.array([np.reshape(r["covariance_ne"], (2, 2)) for r in rows], dtype=float)
     eph = np.array([r["eph_m"] for r in rows], dtype=float)
-    extra = {k: [r.get(k) for r in rows] for k in ("mode", "fused", "rejected", "frame_index")}
+    extra = {k: [r.get(k) for r in rows] for k in ("mode", "fused", "rejected", "frame_index",
+                                                    "wind_n_mps", "wind_e_mps",
+                                                    "heading_bias_rad")}
     order = np.argsort(t, kind="stable")
     return _Track(t[order], ne[order], covs[order], eph[order],
                   {k: [v[i] for i in order] for k, v in extra.items()})
+
+
+def solution_errors(mcap_path: str | Path, truth: str | Path | Truth, topic: str = ch.NAV_SOLUTION,
+                    max_gap_s: float | None = None) -> tuple[FloatArray, FloatArray, FloatArray]:
+    """``(t_s, error_ne, cov_ne)`` of a recorded solution channel where truth exists.
+
+    ``error_ne`` (N, 2) is estimate minus truth (m), ``cov_ne`` (N, 2, 2) the recorded covariance;
+    for time-resolved studies (e.g. ``fbnav experiment map-gap``).
+    """
+    path = Path(mcap_path)
+    tr = _resolve_truth(path, truth)
+    track = _track(path, topic)
+    if track is None:
+        raise InputError(f"{path}: nothing recorded on {topic}")
+    truth_ne, ok = truth_at(tr, run_frame(path), track.t_s, max_gap_s)
+    return track.t_s[ok], (track.ne - truth_ne)[ok], track.cov[ok]
 
 
 def _error_figures(track: _Track | None, truth: Truth, ltp: LocalTangentPlane,
@@ -180,8 +222,8 @@ def _error_figures(track: _Track | None, truth: Truth, ltp: LocalTangentPlane,
                    ) -> dict[str, Any]:
     """Error stats, slope, coverage of ``track`` where truth exists (None figures when empty)."""
     empty = {"horizontal_error_m": None, "error_slope_mps": None, "nees_95_coverage": None,
-             "coverage_50": None, "coverage_99": None, "median_eph_m": None, "count": 0,
-             "duration_s": None}
+             "coverage_50": None, "coverage_99": None, "nees_mean": None, "median_eph_m": None,
+             "count": 0, "duration_s": None}
     if track is None:
         return empty
     truth_ne, ok = truth_at(truth, ltp, track.t_s, max_gap_s)
@@ -196,6 +238,7 @@ def _error_figures(track: _Track | None, truth: Truth, ltp: LocalTangentPlane,
         "horizontal_error_m": horizontal_error_stats(err).as_dict(),
         "error_slope_mps": error_slope_mps(t, np.hypot(err[:, 0], err[:, 1])),
         "nees_95_coverage": cov[0.95], "coverage_50": cov[0.5], "coverage_99": cov[0.99],
+        "nees_mean": float(np.mean(nees(err, track.cov[ok]))),
         "median_eph_m": float(np.median(track.eph_m[ok])), "count": int(ok.sum()),
         "duration_s": float(t[-1] - t[0]),
     }
@@ -233,7 +276,7 @@ def evaluate(mcap_path: str | Path, truth: str | Path | Truth | None = None, *,
     out: dict[str, Any] = {"truth_source": tr.source, "recovered": not ch.is_complete(path)}
     main = _error_figures(nav, tr, ltp, max_gap_s)
     out.update({k: main[k] for k in ("horizontal_error_m", "error_slope_mps", "nees_95_coverage",
-                                      "coverage_50", "coverage_99", "median_eph_m")})
+                                      "coverage_50", "coverage_99", "nees_mean", "median_eph_m")})
     out["solutions_with_truth"] = main["count"]
     out["duration_s"] = float(nav.t_s[-1] - nav.t_s[0])
     modes = nav.extra["mode"]
@@ -256,7 +299,70 @@ def evaluate(mcap_path: str | Path, truth: str | Path | Truth | None = None, *,
             d = _error_figures(dr, tr, ltp, max_gap_s, dr.t_s > lost)
             out["dead_reckoning_after_gps_lost_error_m"] = d["horizontal_error_m"]
             out["dead_reckoning_after_gps_lost_slope_mps"] = d["error_slope_mps"]
+    if lost is not None:
+        bias_truth = heading_bias_truth(path, tr)
+        out["estimation_after_gps_lost"] = estimation_errors(nav, tr, bias_truth, lost)
+        if dr is not None:
+            out["dead_reckoning_estimation_after_gps_lost"] = estimation_errors(
+                dr, tr, bias_truth, lost)
     return ch.clean_json(out)
+
+
+def heading_bias_truth(mcap_path: str | Path, truth: Truth,
+                       window_s: float = BIAS_TRUTH_WINDOW_S) -> tuple[FloatArray, FloatArray] | None:
+    """``(t_s, bias_rad)``: the AHRS yaw error the run saw (module docstring), or ``None``.
+
+    ``None`` when the truth has no yaw or the run recorded no ``/attitude``. The recorded AHRS yaw
+    minus the truth yaw interpolated to the attitude times, wrapped, then a centred moving mean
+    over ``window_s`` (only attitude samples inside the truth's time span count).
+    """
+    if truth.yaw_rad is None:
+        return None
+    rows = [m.decode() for m in ch.read_messages(mcap_path, [ch.ATTITUDE], allow_truncated=True)]
+    if not rows:
+        return None
+    t = np.array([r["t_s"] for r in rows], dtype=float)
+    yaw = np.array([r["yaw_rad"] for r in rows], dtype=float)
+    inside = (t >= truth.t_s[0]) & (t <= truth.t_s[-1])
+    if inside.sum() < 2:
+        return None
+    t, yaw = t[inside], yaw[inside]
+    err = np.angle(np.exp(1j * (yaw - np.interp(t, truth.t_s, truth.yaw_rad))))
+    # Centred moving mean on the (possibly uneven) attitude times, via cumulative sums.
+    csum = np.concatenate([[0.0], np.cumsum(err)])
+    lo = np.searchsorted(t, t - 0.5 * window_s, side="left")
+    hi = np.searchsorted(t, t + 0.5 * window_s, side="right")
+    return t, (csum[hi] - csum[lo]) / (hi - lo)
+
+
+def _abs_stats(values: FloatArray) -> dict[str, float] | None:
+    return None if values.size == 0 else {"mean": float(values.mean()), "max": float(values.max())}
+
+
+def estimation_errors(track: _Track, truth: Truth, bias_truth: tuple[FloatArray, FloatArray] | None,
+                      after_s: float) -> dict[str, Any]:
+    """Wind (m/s) and heading-bias (deg) errors of ``track``'s outputs after ``after_s``.
+
+    ``wind_error_mps`` / ``heading_bias_error_deg``: {mean, max} of the error magnitude, ``None``
+    when the truth lacks the columns (or the track the fields). Only outputs inside the truth's
+    time span count.
+    """
+    t = track.t_s
+    sel = (t > after_s) & (t >= truth.t_s[0]) & (t <= truth.t_s[-1])
+    out: dict[str, Any] = {"wind_error_mps": None, "heading_bias_error_deg": None,
+                           "count": int(sel.sum())}
+    wn, we, b = (track.extra[k] for k in ("wind_n_mps", "wind_e_mps", "heading_bias_rad"))
+    if truth.wind_ne_mps is not None and None not in wn and None not in we:
+        est = np.column_stack([np.array(wn, dtype=float), np.array(we, dtype=float)])[sel]
+        tw = np.column_stack([np.interp(t[sel], truth.t_s, truth.wind_ne_mps[:, k])
+                              for k in (0, 1)])
+        out["wind_error_mps"] = _abs_stats(np.hypot(*(est - tw).T))
+    if bias_truth is not None and None not in b:
+        tb, vb = bias_truth
+        ok = sel & (t >= tb[0]) & (t <= tb[-1])
+        err = np.array(b, dtype=float)[ok] - np.interp(t[ok], tb, vb)
+        out["heading_bias_error_deg"] = _abs_stats(np.degrees(np.abs(np.angle(np.exp(1j * err)))))
+    return out
 
 
 def _vision_figures(path: Path, tr: Truth, ltp: LocalTangentPlane, nav: _Track,

@@ -212,8 +212,22 @@ def fly(
     )
 
 
+MATCHED = {"filter.input_correlation_s": 1.0, "filter.vision_fix_correlation_s": 0.0}
+"""The filter settings that match this module's simulated sensors: AHRS yaw noise a Gauss–Markov
+process of τ = 1 s (``racetrack``) and independent fake fixes (``FakeLocalizer``)."""
+
+
+def matched(cfg: FbnavConfig | None = None) -> FbnavConfig:
+    """``cfg`` (default configuration) with :data:`MATCHED` applied."""
+    out = cfg or FbnavConfig()
+    for key, value in MATCHED.items():
+        out = override(out, key, value)
+    return out
+
+
 def make_nav(loc: FakeLocalizer | None = None, cfg: FbnavConfig | None = None, **kw) -> Navigator:
-    return Navigator(cfg or FbnavConfig(), LTP, loc, GROUND_M, **kw)
+    """A navigator whose noise model matches the simulated sensors (:func:`matched`)."""
+    return Navigator(matched(cfg), LTP, loc, GROUND_M, **kw)
 
 
 def _within_3_sigma(est: float, truth: float, var: float) -> bool:
@@ -512,3 +526,22 @@ def test_the_module_docstring_example_runs() -> None:
 
     result = doctest.testmod(fusion.navigator, optionflags=doctest.ELLIPSIS)
     assert result.attempted >= 8 and result.failed == 0
+
+
+@pytest.mark.parametrize("make", [
+    lambda: GpsSample(3.0, math.nan, 22.4659, ALT_M, fix_type=3, h_acc_m=1.0),
+    lambda: GpsSample(3.0, 60.4047, 22.4659, ALT_M, fix_type=3, h_acc_m=math.inf),
+    lambda: GpsSample(math.inf, 60.4047, 22.4659, ALT_M, fix_type=3, h_acc_m=1.0),
+    lambda: CameraFrame(math.nan, IMAGE),
+    lambda: AttitudeSample(-math.inf, 0.0, 0.0, 0.0),
+])
+def test_non_finite_gps_frame_and_time_values_are_refused_before_touching_the_state(make) -> None:
+    # GIVEN a running navigator
+    nav = _started_nav(racetrack(seed=14, duration_s=5.0))
+    before = nav.filter_state
+    # WHEN a sample with a NaN/inf value or time is built, THEN it is refused with a clear error
+    with pytest.raises(InvalidSampleError, match=r"is (nan|inf|-inf)|not finite"):
+        nav.push(make())
+    # AND the filter state is exactly as it was
+    after = nav.filter_state
+    assert np.array_equal(before.x, after.x) and np.array_equal(before.covariance, after.covariance)

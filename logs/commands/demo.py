@@ -62,10 +62,16 @@ def headline(figures: dict[str, Any]) -> str:
     if dr is not None:
         lines.append(f"    pure dead reckoning after GPS loss (no vision): {stat(dr)}")
     for key, label in (("nees_95_coverage", "truth inside the 95 % ellipse"),
+                       ("coverage_50", "truth inside the 50 % ellipse"),
                        ("vision_fix_rate", "vision fix rate")):
         value = figures.get(key)
         if isinstance(value, int | float):
             lines.append(f"    {label}: {100 * value:.1f} %")
+    err, eph, nees = (figures.get("horizontal_error_m") or {}).get("median"), \
+        figures.get("median_eph_m"), figures.get("nees_mean")
+    if isinstance(err, float) and isinstance(eph, float) and isinstance(nees, float):
+        lines.append(f"    consistency: median eph {eph:.2f} m against a median error of {err:.2f} m; "
+                     f"mean NEES {nees:.2f} (2 if the covariance is honest)")
     return "\n".join(lines)
 
 

@@ -55,6 +55,13 @@ def headline(figures: dict[str, Any]) -> list[str]:
     if dr:
         lines.append(f"pure dead reckoning without GPS: mean {_fmt(dr['mean'], ' m')}, max "
                      f"{_fmt(dr['max'], ' m')}")
+    est = figures.get("estimation_after_gps_lost") or {}
+    wind, bias = est.get("wind_error_mps"), est.get("heading_bias_error_deg")
+    if wind or bias:
+        lines.append("estimation without GPS: wind error mean/max "
+                     f"{_fmt((wind or {}).get('mean'))}/{_fmt((wind or {}).get('max'), ' m/s')}, "
+                     f"heading-bias error mean/max {_fmt((bias or {}).get('mean'))}/"
+                     f"{_fmt((bias or {}).get('max'), ' deg')}")
     return lines
 
 

@@ -43,12 +43,12 @@ from tqdm import tqdm
 
 from fusion.errors import InputError
 from fusion.rotations import nav_R_body_from_euler
+from logs.flight_log import read_flight_log
 from logs.sim.guidance import guided
 from logs.sim.placement import USABLE_VALID_FRACTION, Placement, place_on_map
 from logs.sim.scenario import ScenarioSpec
 from logs.sim.sensors import SensorSpec, SimulatedSensors, simulate_sensors
 from logs.sim.trajectory import Trajectory, TruthState, from_log, synthetic
-from logs.tlog_reader import read_tlog
 from logs.tlog_writer import write_tlog
 from vision.camera import CameraModel, load_camera
 from vision.maps import GeoMap, load_map
@@ -97,7 +97,7 @@ class SimulationPlan:
 def _trajectory(spec: ScenarioSpec, ground_elevation_amsl_m: float) -> Trajectory:
     wind = (spec.wind_n_mps, spec.wind_e_mps)
     if spec.flight is not None:
-        log = read_tlog(spec.flight, require=("ATTITUDE", "VFR_HUD"))
+        log = read_flight_log(spec.flight, require=("ATTITUDE", "VFR_HUD"))
         t_end = None
         if math.isfinite(spec.max_duration_s):
             t_end = log.attitude[0].t_s + spec.max_duration_s
