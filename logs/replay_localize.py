@@ -14,6 +14,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from fusion.config import FbnavConfig
+from fusion.errors import InputError
 from fusion.geodesy import LocalTangentPlane
 from fusion.localizer import Localizer, LocalizerPrior
 from fusion.models import gps_horizontal_sigma_m
@@ -55,14 +56,36 @@ class RecordingLocalizer:
 
 
 def make_localizer(config: FbnavConfig, geo_map: GeoMap, camera: CameraModel) -> Localizer:
-    """The localiser ``config.vision.matcher`` names (seeded with ``config.seed``)."""
-    if config.vision.matcher == "paper":
+    """The localiser ``config.vision.matcher`` names (seeded with ``config.seed``).
+
+    ``vision.dem`` (a terrain spec, :func:`vision.terrain.load_terrain`) wraps the robust
+    localiser in a :class:`~vision.localize.terrain_localizer.TerrainLocalizer`; without a DEM,
+    ``vision.slope_check`` wraps it in a :class:`~vision.localize.terrain_localizer.SlopeMonitor`
+    (docs/terrain.md). Both need the robust matcher (one-line :class:`InputError` otherwise).
+    """
+    v = config.vision
+    if v.matcher == "paper":
+        if v.dem or v.slope_check:
+            raise InputError("vision.dem and vision.slope_check need vision.matcher = robust "
+                             "(the paper matcher has no terrain support)")
         from vision.localize.paper import PaperLocalizer
 
-        return PaperLocalizer(geo_map, camera, config.vision)
+        return PaperLocalizer(geo_map, camera, v)
     from vision.localize.robust import RobustLocalizer
 
-    return RobustLocalizer(geo_map, camera, config.vision, config.sensors, seed=config.seed)
+    robust = RobustLocalizer(geo_map, camera, v, config.sensors, seed=config.seed)
+    if v.dem:
+        from vision.localize.terrain_localizer import TerrainLocalizer
+        from vision.terrain import load_terrain
+
+        terrain = load_terrain(v.dem, geo_map)
+        if not terrain.is_flat:
+            return TerrainLocalizer(robust, terrain, camera)
+    elif v.slope_check:
+        from vision.localize.terrain_localizer import SlopeMonitor
+
+        return SlopeMonitor(robust)
+    return robust
 
 
 # --------------------------------------------------------------------------------------------------

@@ -279,3 +279,38 @@ def test_ray_grid_intersection_equals_direct_call() -> None:
         assert direct.valid.mean() > 0.5 and (~direct.valid).any()  # sky in view
         np.testing.assert_allclose(fast.range_m[direct.valid], direct.range_m[direct.valid],
                                    atol=0.01)
+
+
+@pytest.mark.parametrize("spec", ["builtin:slope?grade=0.15&azimuth_deg=30",
+                                  "builtin:hill?height_m=30&sigma_m=150"])
+def test_flatten_lattice_matches_exact_warp(spec: str) -> None:
+    """The stride-8 flattened view (exact warp on a lattice, bilinear between) equals the exact
+    per-pixel warp (stride 1) to a small fraction of a grey level; names stay in vision.render."""
+    import cv2
+
+    from fusion.rotations import nav_R_body_from_euler
+    from vision.camera import CameraModel
+    from vision.render import FlattenedView, flatten_terrain_view
+
+    geo = load_map("builtin:procedural")
+    terrain = load_terrain(spec, geo)
+    cam = CameraModel.default()
+    rng = np.random.default_rng(4)
+    img = cv2.GaussianBlur(rng.integers(0, 256, (cam.height, cam.width, 3), dtype=np.uint8),
+                           (5, 5), 1.5)
+    R = nav_R_body_from_euler(0.05, -0.02, 1.0)
+    args = (img, cam, R, (-80.0, 40.0), 110.0, terrain)
+    exact = flatten_terrain_view(*args, stride_px=1)
+    fast = flatten_terrain_view(*args)
+    assert isinstance(fast, FlattenedView) and fast.height_agl_m == exact.height_agl_m
+    both = exact.valid & fast.valid
+    assert both.sum() > 0.8 * exact.valid.sum() > 0
+    assert np.count_nonzero(exact.valid ^ fast.valid) < 0.002 * exact.valid.size
+    diff = np.abs(exact.image.astype(int) - fast.image.astype(int))[both]
+    assert diff.mean() < 0.1 and np.percentile(diff, 99.9) <= 3
+    grey = flatten_terrain_view(cv2.cvtColor(img, cv2.COLOR_BGR2GRAY), *args[1:])
+    np.testing.assert_array_equal(grey.valid, fast.valid)
+    want = cv2.cvtColor(fast.image, cv2.COLOR_BGR2GRAY).astype(int)
+    assert grey.image.ndim == 2 and np.abs(grey.image.astype(int) - want)[both].mean() < 1.0
+    with pytest.raises(InputError, match="stride_px"):
+        flatten_terrain_view(*args, stride_px=0)

@@ -17,8 +17,9 @@ the crop-from-image homography (numpy, float32) and samples the crop with one ``
 (bilinear; the validity with nearest). The crop is resampled once, there is no intermediate
 undistorted image.
 
-Terrain: with a non-flat :class:`vision.terrain.Terrain` the reference view is ray cast instead
-(pixel -> ray -> first terrain point -> map texture, one ``cv2.remap`` of the crop) and
+Terrain (code in :mod:`vision.render_terrain`): with a non-flat :class:`vision.terrain.Terrain`
+the reference view is ray cast instead (pixel -> ray -> first terrain point -> map texture, one
+``cv2.remap`` of the crop) and
 :func:`render_ground_view` projects every raster pixel's 3-D terrain point into the camera; the
 camera's ``height_agl_m`` is then above the map's reference elevation. No terrain, or a
 ``FlatTerrain``, runs the flat code unchanged.
@@ -35,6 +36,7 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass
 from functools import lru_cache
+from typing import TYPE_CHECKING
 
 import cv2
 import numpy as np
@@ -53,7 +55,10 @@ from vision.footprint import (
     image_from_ground_homography,
 )
 from vision.maps.base import GeoMap, GroundRaster
-from vision.terrain import Terrain, intersect_ray_grid
+from vision.terrain import Terrain
+
+if TYPE_CHECKING:  # importable from here (module __getattr__ below; no import cycle at run time)
+    from vision.render_terrain import FlattenedView, flatten_terrain_view  # noqa: F401
 
 FloatArray = NDArray[np.float64]
 BoolArray = NDArray[np.bool_]
@@ -208,12 +213,14 @@ def render_reference_view(
     ``gsd_m`` is the crop resolution (m/px); default: the median ground footprint of a pixel,
     clamped to ``[geo_map.gsd_m, 4 m]`` (never finer than the map). ``terrain`` (a non-flat
     :class:`vision.terrain.Terrain`) renders over it instead: ``height_agl_m`` is then the
-    camera's height above the map's reference elevation (see :func:`_render_over_terrain`); None
+    camera's height above the map's reference elevation (see :mod:`vision.render_terrain`); None
     or a ``FlatTerrain`` keeps the flat path (identical output).
     """
     if terrain is not None and not terrain.is_flat:
-        return _render_over_terrain(geo_map, camera, nav_R_body, camera_ne_m, height_agl_m,
-                                    max_slant_range_m, min_depression_deg, gsd_m, terrain)
+        from vision.render_terrain import render_over_terrain  # noqa: PLC0415 (cycle)
+
+        return render_over_terrain(geo_map, camera, nav_R_body, camera_ne_m, height_agl_m,
+                                   max_slant_range_m, min_depression_deg, gsd_m, terrain)
     R, ne, h = check_pose(nav_R_body, camera_ne_m, height_agl_m)
     R = R.copy()  # kept in the view, read-only: never freeze the caller's array
     R.setflags(write=False)
@@ -275,97 +282,6 @@ def render_reference_view(
     return view(rendered, valid_u8.view(bool), raster, crop_from_image)
 
 
-def _terrain_footprint(
-    camera: CameraModel, R: FloatArray, ne: tuple[float, float], h: float, terrain: Terrain,
-    max_slant_range_m: float, min_depression_deg: float, grid: int = 32,
-) -> tuple[tuple[float, float, float, float] | None, float | None]:
-    """Box ``(n0, n1, e0, e1)`` of the terrain points seen by a ``grid x grid`` pixel lattice
-    (plus the image border) and the median pixel footprint ``range / (f sqrt(incidence))`` (m);
-    ``(None, None)`` when no sampled pixel sees the ground."""
-    _, rays_in = grid_rays(camera, grid)
-    _, rays_border = border_rays(camera, 4 * grid)
-    cam_rays = np.concatenate([rays_in, rays_border])
-    cam_rays = cam_rays / np.linalg.norm(cam_rays, axis=1, keepdims=True)
-    rays = cam_rays @ (R @ camera.body_R_cam).T
-    hit = terrain.intersect_rays([ne[0], ne[1], -h], rays, max_slant_range_m)
-    ok = hit.valid & (rays[:, 2] >= math.sin(math.radians(min_depression_deg)))
-    if not ok.any():
-        return None, None
-    n, e = hit.north_m[ok], hit.east_m[ok]
-    box = (float(n.min()), float(n.max()), float(e.min()), float(e.max()))
-    inner = ok[: len(rays_in)]
-    if not inner.any():
-        inner = ok
-    r = rays[: len(inner)][inner]
-    gn, ge = terrain.gradient(hit.north_m[: len(inner)][inner], hit.east_m[: len(inner)][inner])
-    inc = (r[:, 2] + gn * r[:, 0] + ge * r[:, 1]) / np.sqrt(1.0 + gn * gn + ge * ge)
-    f = 0.5 * (camera.fx + camera.fy)
-    rng_m = hit.range_m[: len(inner)][inner]
-    return box, float(np.median(rng_m / (f * np.sqrt(np.clip(inc, 0.02, 1.0)))))
-
-
-def _render_over_terrain(
-    geo_map: GeoMap, camera: CameraModel, nav_R_body: ArrayLike, camera_ne_m: tuple[float, float],
-    height_agl_m: float, max_slant_range_m: float, min_depression_deg: float,
-    gsd_m: float | None, terrain: Terrain,
-) -> RenderedView:
-    """Reference view over a terrain: pixel -> ray -> terrain point -> map texture.
-
-    Every (distorted) pixel centre's cached camera ray is rotated to NED and intersected with the
-    terrain (:func:`vision.terrain.intersect_ray_grid`, first hit along the ray, so hills occlude);
-    the crop of the map over the hits' box is sampled at the hit points with one ``cv2.remap``
-    (bilinear; validity nearest after the same 3x3 erosion). A pixel is valid when its ray is at
-    least ``min_depression_deg`` below the horizon, meets the known terrain within
-    ``max_slant_range_m`` and lands on valid imagery. The view's ``crop_from_image`` is None (no
-    homography relates image and crop) and ``image_from_ground`` is the flat-ground homography of
-    the pose (an approximation); ``ground_from_pixel`` intersects the terrain.
-    """
-    R, ne, h = check_pose(nav_R_body, camera_ne_m, height_agl_m)
-    cut_sine(h, max_slant_range_m, min_depression_deg)  # validates the cut parameters
-    R = R.copy()
-    R.setflags(write=False)
-    H_img_ground = image_from_ground_homography(camera, R, ne, h)
-    H_img_ground.setflags(write=False)
-    shape = (camera.height, camera.width)
-    grid = _camera_grid(camera)
-    rays = grid.rays_cam.astype(np.float64) @ (R @ camera.body_R_cam).T
-    hit = intersect_ray_grid(terrain, np.array([ne[0], ne[1], -h]), rays.reshape(*shape, 3),
-                             max_slant_range_m)
-    ok = hit.valid & (rays[:, 2].reshape(shape) >= math.sin(math.radians(min_depression_deg)))
-
-    def view(image: ImageArray, valid: BoolArray, raster: GroundRaster | None) -> RenderedView:
-        image.setflags(write=False)
-        valid.setflags(write=False)
-        return RenderedView(image, valid, raster, None, H_img_ground, camera, R, ne, h,
-                            float(max_slant_range_m), float(min_depression_deg), terrain)
-
-    if not ok.any():
-        return view(np.zeros((*shape, 3), np.uint8), np.zeros(shape, bool), None)
-    north, east = hit.north_m[ok], hit.east_m[ok]
-    if gsd_m is None:
-        _, med = _terrain_footprint(camera, R, ne, h, terrain, max_slant_range_m,
-                                    min_depression_deg)
-        gsd = max(geo_map.gsd_m, min(med if med is not None else geo_map.gsd_m, MAX_AUTO_GSD_M))
-    else:
-        if not (math.isfinite(gsd_m) and gsd_m > 0.0):
-            raise InputError(f"render: gsd_m {gsd_m} must be positive")
-        gsd = float(gsd_m)
-    pad = 3.0 * gsd
-    raster = geo_map.ground_crop(float(north.min()) - pad, float(north.max()) + pad,
-                                 float(east.min()) - pad, float(east.max()) + pad, gsd)
-    g = raster.gsd_m
-    map_x = np.where(ok, (hit.east_m - raster.east_min_m) / g, -10.0).astype(np.float32)
-    map_y = np.where(ok, (raster.north_max_m - hit.north_m) / g, -10.0).astype(np.float32)
-    crop_valid = cv2.erode(raster.valid.view(np.uint8), _KERNEL3, borderType=cv2.BORDER_CONSTANT,
-                           borderValue=0)
-    image = cv2.remap(raster.image, map_x, map_y, cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT)
-    valid_u8 = cv2.remap(crop_valid, map_x, map_y, cv2.INTER_NEAREST,
-                         borderMode=cv2.BORDER_CONSTANT)
-    valid_u8 = cv2.bitwise_and(valid_u8, ok.view(np.uint8))
-    rendered: ImageArray = np.asarray(cv2.bitwise_and(image, image, mask=valid_u8), np.uint8)
-    return view(rendered, valid_u8.view(bool), raster)
-
-
 # --------------------------------------------------------------------------------------------------
 # Camera image onto the ground
 # --------------------------------------------------------------------------------------------------
@@ -407,9 +323,11 @@ def render_ground_view(
     point. Occlusion is not tested (a point hidden behind a hill takes the hill's colour).
     """
     if terrain is not None and not terrain.is_flat:
-        return _ground_view_over_terrain(image, camera, nav_R_body, camera_ne_m, height_agl_m,
-                                         gsd_m, max_slant_range_m, min_depression_deg,
-                                         image_valid, bounds_ne_m, terrain)
+        from vision.render_terrain import ground_view_over_terrain  # noqa: PLC0415 (cycle)
+
+        return ground_view_over_terrain(image, camera, nav_R_body, camera_ne_m, height_agl_m,
+                                        gsd_m, max_slant_range_m, min_depression_deg,
+                                        image_valid, bounds_ne_m, terrain)
     R, ne, h = check_pose(nav_R_body, camera_ne_m, height_agl_m)
     img = _check_camera_image(image, camera, image_valid)
     sin_cut = cut_sine(h, max_slant_range_m, min_depression_deg)
@@ -469,63 +387,6 @@ def render_ground_view(
     return GroundRaster(out, valid, n1, e0, gsd)
 
 
-def _ground_view_over_terrain(
-    image: ImageArray, camera: CameraModel, nav_R_body: ArrayLike,
-    camera_ne_m: tuple[float, float], height_agl_m: float, gsd_m: float | None,
-    max_slant_range_m: float, min_depression_deg: float, image_valid: BoolArray | None,
-    bounds_ne_m: tuple[float, float, float, float] | None, terrain: Terrain,
-) -> GroundRaster:
-    """:func:`render_ground_view` over a terrain (see its docstring)."""
-    R, ne, h = check_pose(nav_R_body, camera_ne_m, height_agl_m)
-    img = _check_camera_image(image, camera, image_valid)
-    cut_sine(h, max_slant_range_m, min_depression_deg)  # validates the cut parameters
-    if gsd_m is not None and not (math.isfinite(gsd_m) and gsd_m > 0.0):
-        raise InputError(f"ground view: gsd_m {gsd_m} must be positive")
-    box, med = _terrain_footprint(camera, R, ne, h, terrain, max_slant_range_m,
-                                  min_depression_deg)
-    gsd = gsd_m if gsd_m is not None else (min(med, MAX_AUTO_GSD_M) if med is not None else 1.0)
-    if box is not None:
-        pad = 3.0 * gsd
-        box = (box[0] - pad, box[1] + pad, box[2] - pad, box[3] + pad)
-        if bounds_ne_m is not None:
-            b = bounds_ne_m
-            box = (max(box[0], b[0]), min(box[1], b[1]), max(box[2], b[2]), min(box[3], b[3]))
-            if box[0] >= box[1] or box[2] >= box[3]:
-                box = None
-    if box is None:
-        return GroundRaster(np.zeros((1, 1, 3), np.uint8), np.zeros((1, 1), bool), ne[0], ne[1],
-                            gsd)
-    n0, n1, e0, e1 = box
-    width = int(math.ceil((e1 - e0) / gsd)) + 1
-    height = int(math.ceil((n1 - n0) / gsd)) + 1
-    if width * height > _MAX_GROUND_VIEW_PX:
-        raise InputError(f"ground view of {width}x{height} px at {gsd} m/px is too large; "
-                         "use a coarser gsd_m")
-    north = (n1 - np.arange(height, dtype=float) * gsd)[:, None] * np.ones((1, width))
-    east = (e0 + np.arange(width, dtype=float) * gsd)[None, :] * np.ones((height, 1))
-    up = terrain.height_above_reference_m(north, east)
-    known = np.isfinite(up)
-    p_nav = np.stack([north - ne[0], east - ne[1], h - np.where(known, up, 0.0)], axis=-1)
-    slant = np.linalg.norm(p_nav, axis=-1)
-    depression = np.arctan2(p_nav[..., 2], np.hypot(p_nav[..., 0], p_nav[..., 1]))
-    uv, in_view = camera.pixel_from_cam_point(p_nav @ (R @ camera.body_R_cam))
-    ok = (known & in_view & (slant <= max_slant_range_m)
-          & (depression >= math.radians(min_depression_deg)))
-    map_x = np.where(ok, uv[..., 0], -10.0).astype(np.float32)
-    map_y = np.where(ok, uv[..., 1], -10.0).astype(np.float32)
-    if image_valid is None:
-        in_img = np.full(img.shape[:2], 255, np.uint8)
-    else:
-        in_img = np.asarray(cv2.erode(np.asarray(image_valid, dtype=np.uint8) * 255, _KERNEL3,
-                                      borderType=cv2.BORDER_CONSTANT, borderValue=255), np.uint8)
-    out = cv2.remap(img, map_x, map_y, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
-    m = cv2.remap(in_img, map_x, map_y, cv2.INTER_NEAREST, borderMode=cv2.BORDER_CONSTANT,
-                  borderValue=0)
-    valid = ok & (m > 0)
-    out = np.asarray(out, dtype=np.uint8) * valid[..., None].view(np.uint8)
-    return GroundRaster(out, valid, n1, e0, gsd)
-
-
 def _distorted_maps(
     camera: CameraModel, image_from_crop: FloatArray, width: int, height: int
 ) -> tuple[NDArray[np.float32], NDArray[np.float32], BoolArray]:
@@ -565,92 +426,13 @@ def _check_camera_image(
     return np.asarray(cv2.cvtColor(img, cv2.COLOR_GRAY2BGR) if img.ndim == 2 else img, np.uint8)
 
 
-# --------------------------------------------------------------------------------------------------
-# Terrain-flattened camera view (what a flat-ground matcher can register)
-# --------------------------------------------------------------------------------------------------
+_TERRAIN_NAMES = ("FlattenedView", "flatten_terrain_view")
 
 
-@dataclass(frozen=True, slots=True, eq=False)
-class FlattenedView:
-    """A camera image re-rendered as if the ground were flat, at a pose (see
-    :func:`flatten_terrain_view`). ``image``/``valid`` are in the same camera's pixel grid;
-    ``height_agl_m`` is the virtual camera's height above the virtual flat ground (give it to a
-    flat-ground localiser as the prior height); :meth:`real_from_virtual` maps virtual pixels
-    back to pixels of the real image (NaN where the terrain point is unknown or behind)."""
+def __getattr__(name: str) -> object:
+    """The terrain-flattened view lives in :mod:`vision.render_terrain`; importable from here."""
+    if name in _TERRAIN_NAMES:
+        from vision import render_terrain  # noqa: PLC0415 (cycle)
 
-    image: ImageArray
-    valid: BoolArray
-    height_agl_m: float
-    plane_up_m: float
-    camera: CameraModel
-    nav_R_body: FloatArray  # noqa: N815
-    camera_ne_m: tuple[float, float]
-    camera_height_m: float
-    terrain: Terrain
-
-    def real_from_virtual(self, uv: ArrayLike) -> FloatArray:
-        """Real-image pixels ``(..., 2)`` of virtual pixels ``(..., 2)`` (NaN where undefined)."""
-        cam, R, (cn, ce) = self.camera, self.nav_R_body, self.camera_ne_m
-        rays = cam.nav_rays_from_pixel(np.asarray(uv, dtype=float), R)
-        down = rays[..., 2]
-        ok = down > 1e-6
-        s = np.where(ok, self.height_agl_m / np.where(ok, down, 1.0), 0.0)
-        north, east = cn + s * rays[..., 0], ce + s * rays[..., 1]
-        up = self.terrain.height_above_reference_m(north, east)
-        ok &= np.isfinite(up)
-        p = np.stack([north - cn, east - ce, self.camera_height_m - np.where(ok, up, 0.0)], -1)
-        px, _ = cam.pixel_from_cam_point(p @ (R @ cam.body_R_cam))
-        z_ok = np.isfinite(px).all(axis=-1)
-        return np.where((ok & z_ok)[..., None], px, np.nan)
-
-
-def flatten_terrain_view(
-    image: ImageArray, camera: CameraModel, nav_R_body: ArrayLike,
-    camera_ne_m: tuple[float, float], height_agl_m: float, terrain: Terrain,
-    image_valid: BoolArray | None = None, max_slant_range_m: float = 600.0,
-    min_depression_deg: float = 8.0,
-) -> FlattenedView:
-    """Warp a camera image taken over ``terrain`` into the view the same camera would have over
-    **flat** ground, at the pose ``(nav_R_body, camera_ne_m, height_agl_m)`` (``height_agl_m``
-    above the map's reference elevation; typically the localiser's prior).
-
-    The virtual flat ground lies at the terrain height ``plane_up_m`` where the optical axis meets
-    the terrain (so the virtual height is the clearance there); each virtual pixel's ray meets it
-    at ``(north, east)``, whose **terrain** point is projected into the real camera and sampled
-    (bilinear, one ``cv2.remap``). A map feature at ``(north, east)`` then appears in the virtual
-    view where a flat-ground matcher expects it, up to the prior's pose error — so an unmodified
-    flat-ground localiser can register it; :meth:`FlattenedView.real_from_virtual` turns its
-    matched pixels back into real-image pixels for :func:`vision.terrain_solve.terrain_fix`.
-    Occlusion is not modelled (smooth terrain).
-    """
-    R, ne, h = check_pose(nav_R_body, camera_ne_m, height_agl_m)
-    img = _check_camera_image(image, camera, image_valid)
-    axis = camera.nav_rays_from_pixel(np.array([camera.cx, camera.cy]), R)
-    hit = terrain.intersect_rays([ne[0], ne[1], -h], axis, max_slant_range_m)
-    if hit.valid:
-        plane = float(-hit.points_ned[2])
-    else:
-        under = terrain.height_above_reference_m(ne[0], ne[1])
-        plane = float(under) if np.isfinite(under) else 0.0
-    h_v = h - plane
-    if not h_v > 1.0:
-        raise InputError(f"flatten view: the camera is {h_v:.1f} m above the terrain at its "
-                         "optical axis")
-    view = FlattenedView(np.zeros((0, 0, 3), np.uint8), np.zeros((0, 0), bool), h_v, plane,
-                         camera, R.copy(), ne, h, terrain)
-    uu, vv = np.meshgrid(np.arange(camera.width, dtype=float),
-                         np.arange(camera.height, dtype=float))
-    real = view.real_from_virtual(np.stack([uu, vv], axis=-1))
-    rays = camera.nav_rays_from_pixel(np.stack([uu, vv], axis=-1), R)
-    cut = rays[..., 2] >= cut_sine(h_v, max_slant_range_m, min_depression_deg)
-    ok = cut & np.isfinite(real).all(axis=-1)
-    map_x = np.where(ok, real[..., 0], -10.0).astype(np.float32)
-    map_y = np.where(ok, real[..., 1], -10.0).astype(np.float32)
-    out = cv2.remap(img, map_x, map_y, cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT)
-    src_valid = (np.full(img.shape[:2], 255, np.uint8) if image_valid is None
-                 else np.asarray(image_valid, dtype=np.uint8) * 255)
-    m = cv2.remap(src_valid, map_x, map_y, cv2.INTER_NEAREST, borderMode=cv2.BORDER_CONSTANT,
-                  borderValue=0)
-    valid = ok & (m > 0)
-    out = np.asarray(out, np.uint8) * valid[..., None].view(np.uint8)
-    return FlattenedView(out, valid, h_v, plane, camera, view.nav_R_body, ne, h, terrain)
+        return getattr(render_terrain, name)
+    raise AttributeError(f"module 'vision.render' has no attribute {name!r}")

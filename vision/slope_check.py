@@ -41,6 +41,11 @@ DEFAULT_ALPHA = 1e-3
 DEFAULT_MIN_GRADE = 0.05
 
 
+class TerrainSlopeWarning(UserWarning):
+    """Most recent flat-ground fixes show a slope the flat model cannot explain (no DEM given);
+    issued once by :class:`vision.localize.terrain_localizer.SlopeMonitor`."""
+
+
 @dataclass(frozen=True, slots=True)
 class SlopeCheck:
     """Result of :func:`slope_check` (grade in m/m, azimuth in degrees clockwise from north)."""

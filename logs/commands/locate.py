@@ -42,6 +42,8 @@ def add_parser(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None
     p.add_argument("--prior", required=True,
                    help="LAT,LON[,SIGMA_M]: where to search (sigma default 20 m)")
     p.add_argument("--matcher", choices=("robust", "paper"), default=None, help="vision.matcher")
+    p.add_argument("--dem", metavar="SPEC", help="vision.dem: terrain under the map (GeoTIFF DEM "
+                   "or builtin:slope?...; --agl is then above the map's reference elevation)")
     p.add_argument("--relocalise", action="store_true", help="search much wider (prior is lost)")
     p.add_argument("--config", help="run configuration TOML")
     p.add_argument("--json", action="store_true", help="print JSON (default: a short text line)")
@@ -57,6 +59,8 @@ def run(args: argparse.Namespace) -> int:
     config = load_config_file(args.config)
     if args.matcher:
         config = override(config, "vision.matcher", args.matcher)
+    if args.dem:
+        config = override(config, "vision.dem", args.dem)
     roll, pitch, yaw = _floats(args.attitude, "--attitude", (3,))
     prior = _floats(args.prior, "--prior", (2, 3))
     sigma = prior[2] if len(prior) == 3 else 20.0

@@ -2,7 +2,7 @@
 
 ``fbnav replay (SCENARIO_DIR | LOG [--video FILE | --images DIR] [--frame-times CSV]
 [--camera TOML]) --map MAP --out RUN.mcap [--mode closed-loop|open-loop] [--matcher robust|paper]
-[--smoother] [--gps-denied-from S] [--video-offset S] [--config FILE]`` (see logs/replay.py).
+[--dem SPEC] [--smoother] [--gps-denied-from S] [--video-offset S] [--config FILE]`` (see logs/replay.py).
 A scenario folder is read as a real flight would be: telemetry.tlog, video.mp4, frames.csv,
 camera.toml — never truth.csv or scenario.json.
 
@@ -40,6 +40,8 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
                    help="camera clock minus autopilot clock, s (t_autopilot = t_camera - S)")
     p.add_argument("--mode", choices=("closed-loop", "open-loop"), help="replay.mode")
     p.add_argument("--matcher", choices=("robust", "paper"), help="vision.matcher")
+    p.add_argument("--dem", metavar="SPEC", help="vision.dem: terrain under the map (GeoTIFF DEM "
+                   "or builtin:slope?.../builtin:hill?...; docs/terrain.md)")
     p.add_argument("--smoother", action="store_true", default=None,
                    help="smoother.enabled: the GTSAM fixed-lag smoother instead of the EKF")
     p.add_argument("--gps-denied-from", type=float, help="ignore GPS from this boot time, s")
@@ -50,7 +52,7 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     p.set_defaults(func=run)
 
 
-_OVERRIDES = (("mode", "replay.mode"), ("matcher", "vision.matcher"),
+_OVERRIDES = (("mode", "replay.mode"), ("matcher", "vision.matcher"), ("dem", "vision.dem"),
               ("smoother", "smoother.enabled"), ("gps_denied_from", "replay.gps_denied_from_s"),
               ("latency", "replay.processing_latency_s"), ("frame_rate", "replay.frame_rate_hz"))
 

@@ -57,7 +57,7 @@ _FLAG_TO_FIELD = {
     "gps_denied_from": "gps_denied_from_s", "frame_rate": "frame_rate_hz",
     "attitude_noise_deg": "attitude_noise_deg", "yaw_noise_deg": "yaw_noise_deg",
     "yaw_drift_deg_per_min": "yaw_drift_deg_per_min", "airspeed_noise_mps": "airspeed_noise_mps",
-    "video_offset": "video_clock_offset_s",
+    "video_offset": "video_clock_offset_s", "dem": "dem",
 }
 
 
@@ -81,6 +81,8 @@ def spec_from_args(args: argparse.Namespace, base: ScenarioSpec | None = None) -
 def add_parser(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
     p = sub.add_parser("simulate", help="simulate a flight with ground truth, telemetry and video")
     add_scenario_arguments(p)
+    p.add_argument("--dem", metavar="SPEC", help="terrain the camera sees (ScenarioSpec.dem): "
+                   "GeoTIFF DEM or builtin:slope?.../builtin:hill?... (docs/terrain.md)")
     p.add_argument("--out", required=True, help="output folder")
     p.add_argument("--no-video", action="store_true", help="skip rendering the camera video")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
