@@ -1,0 +1,237 @@
+"""A-posteriori consistency correction of the robust matcher's fix covariance.
+
+Why. ``fbnav experiment covariance`` (``logs/experiments/covariance.py``, results in
+``docs/experiments.md``) finds the robust matcher's north/east ellipses too small under appearance
+change while its pixel residuals are *smaller* than the pixel noise model predicts (the solve's
+a-posteriori variance factor ``chi2 / (2N - dof)`` is below 1 on almost every fix, so the existing
+residual scaling never acts). Small residuals with large pose errors is the signature of
+**correlated feature errors**: the scene change between the map and the camera (the simulator's
+parallax displacement field has a ~3 m correlation length and is strongest exactly in the textured
+areas where ORB finds its keypoints; real seasonal/building changes behave alike) moves nearby
+keypoints together. The least-squares solve treats N inliers as N independent measurements, so its
+information is too large by about ``N / N_eff``, where ``N_eff`` is the effective number of
+independent ones.
+
+Model. With a Gaussian correlation ``rho(d) = exp(-d^2 / (2 L^2))`` between the ground errors of
+two inliers ``d`` metres apart, the mean of N equally weighted errors has the variance of
+``N_eff = N^2 / sum_ij rho(d_ij)`` independent ones (:func:`effective_fraction`). The correction
+keeps the solve's geometry and its attitude/height priors and scales only the image's part of the
+information:
+
+    info_px = inv(covariance_full) - D          (D = diag(0, 0, 0, 1/sigma_roll^2, 1/sigma_pitch^2,
+                                                  1/sigma_height^2) when the attitude was solved)
+    info'   = info_px / k + D,   k = max(alpha N / N_eff, 1)
+    P'      = inv(info')[:3, :3]                 over (north_m, east_m, yaw_rad)
+
+With the attitude held fixed (3×3 solve), ``P' = P + (k - 1) P_px`` with ``P_px`` the solve's
+pixel-only covariance (the attitude inflation is kept as it was). ``alpha`` is a residual global
+factor; clamping ``k`` at 1 (:func:`inflation`) means the correction never makes a fix more
+confident than the solve claimed. ``L`` and ``alpha`` are the only parameters; they were fitted
+by maximum likelihood of the north/east errors on the **tuning seeds only** (:func:`fit_model`;
+seeds, scenario and command in :data:`DEFAULT_MODEL`'s comment) and checked on unseen seeds.
+
+Use: :class:`ConsistentLocalizer` wraps a :class:`~vision.localize.robust.RobustLocalizer` (it
+reads the registration the localiser keeps in ``last``); :meth:`ConsistencyModel.correct` does
+the same for one fix. Frames and units of ``docs/conventions.md`` (NED metres, radians).
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Sequence
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+from numpy.typing import ArrayLike, NDArray
+from scipy.spatial import cKDTree
+
+from fusion.errors import InputError
+from fusion.localizer import Localizer, LocalizerPrior
+from fusion.types import CameraFrame, NoFix, VisionFix
+
+FloatArray = NDArray[np.float64]
+
+CUTOFF_SIGMAS = 5.0
+"""Pairs further apart than this many ``L`` are ignored (``rho`` < 4e-6)."""
+
+
+def effective_fraction(ground_ne_m: ArrayLike, correlation_m: float) -> float:
+    """``N_eff / N`` of points whose errors correlate as ``exp(-d^2 / (2 L^2))`` (1 when L = 0).
+
+    ``ground_ne_m`` (N, 2) metres. ``N_eff = N^2 / sum_ij rho(d_ij)``; the result is in (0, 1].
+    Pairs within ``CUTOFF_SIGMAS * L`` come from a k-d tree (scipy), so the cost grows with the
+    number of close pairs, not with ``N^2``.
+    """
+    g = np.asarray(ground_ne_m, dtype=float).reshape(-1, 2)
+    if not (math.isfinite(correlation_m) and correlation_m >= 0.0):
+        raise InputError(f"consistency: correlation length {correlation_m} m must be >= 0")
+    n = len(g)
+    if n <= 1 or correlation_m == 0.0:
+        return 1.0
+    pairs = cKDTree(g).query_pairs(CUTOFF_SIGMAS * correlation_m, output_type="ndarray")
+    d2 = np.sum((g[pairs[:, 0]] - g[pairs[:, 1]]) ** 2, axis=1)
+    total = n + 2.0 * float(np.exp(-0.5 * d2 / correlation_m**2).sum())
+    return float(min(1.0, n / total))
+
+
+@dataclass(frozen=True, slots=True)
+class ConsistencyModel:
+    """Correlated-feature-error correction (module docstring): ``correlation_m`` = L (m),
+    ``alpha`` the residual global variance factor (>= 1 means inflate)."""
+
+    correlation_m: float = 0.0
+    alpha: float = 1.0
+
+    def __post_init__(self) -> None:
+        if not (math.isfinite(self.correlation_m) and self.correlation_m >= 0.0):
+            raise InputError(f"consistency model: correlation_m {self.correlation_m} must be >= 0")
+        if not (math.isfinite(self.alpha) and self.alpha > 0.0):
+            raise InputError(f"consistency model: alpha {self.alpha} must be > 0")
+
+    def covariance(self, covariance_full: ArrayLike, ground_ne_m: ArrayLike,
+                   attitude_sigmas: tuple[float, float, float] | None,
+                   pixel_covariance: ArrayLike | None = None,
+                   fix_covariance: ArrayLike | None = None) -> FloatArray:
+        """The corrected 3×3 (north, east, yaw) covariance of one fix.
+
+        ``covariance_full`` is the solve's 6×6 (attitude solved with ``attitude_sigmas`` =
+        roll rad, pitch rad, height m) or 3×3 inverse information; for a 3×3 solve pass the
+        fix's (inflated) ``fix_covariance`` and ``pixel_covariance`` = the solve's own 3×3.
+        """
+        k = inflation(self.alpha, effective_fraction(ground_ne_m, self.correlation_m))
+        return scaled_covariance(k, covariance_full, attitude_sigmas, pixel_covariance,
+                                 fix_covariance)
+
+    def correct(self, fix: VisionFix, registration: Any, prior: LocalizerPrior) -> VisionFix:
+        """``fix`` with the corrected covariance, from the localiser's ``registration``
+        (:class:`vision.localize.robust.Registration` of this fix) and the prior it was given."""
+        if fix.yaw_rad is None:
+            return fix
+        sol = registration.solution
+        ground = registration.ground_ne_m[registration.inliers]
+        sig = (prior.sigma_roll_rad, prior.sigma_pitch_rad, prior.sigma_height_m)
+        if sol.attitude_solved:
+            cov = self.covariance(sol.covariance_full, ground, sig)
+        else:
+            cov = self.covariance(sol.covariance_full, ground, None, sol.covariance,
+                                  fix.covariance)
+        return VisionFix(fix.t_s, fix.north_m, fix.east_m, cov, fix.yaw_rad, fix.quality)
+
+
+def inflation(alpha: float, fraction: float) -> float:
+    """``k = max(alpha / (N_eff / N), 1)``: never more confident than the solve itself."""
+    return max(alpha / fraction, 1.0)
+
+
+def scaled_covariance(k: float, covariance_full: ArrayLike,
+                      attitude_sigmas: tuple[float, float, float] | None,
+                      pixel_covariance: ArrayLike | None = None,
+                      fix_covariance: ArrayLike | None = None) -> FloatArray:
+    """The 3×3 covariance with the image's information divided by ``k`` (module docstring)."""
+    C = np.asarray(covariance_full, dtype=float)
+    if C.shape == (6, 6):
+        if attitude_sigmas is None:
+            raise InputError("consistency: a 6x6 solve needs its attitude sigmas")
+        D = np.diag(np.r_[0.0, 0.0, 0.0, 1.0 / np.square(np.asarray(attitude_sigmas))])
+        info = (np.linalg.inv(C) - D) / k + D
+        out = np.linalg.inv(0.5 * (info + info.T))[:3, :3]
+    elif C.shape == (3, 3):
+        P = np.asarray(fix_covariance if fix_covariance is not None else C, dtype=float)
+        Ppx = np.asarray(pixel_covariance if pixel_covariance is not None else C, dtype=float)
+        out = P + (k - 1.0) * Ppx
+    else:
+        raise InputError(f"consistency: solve covariance of shape {C.shape} (need 3x3 or 6x6)")
+    out = 0.5 * (out + out.T)
+    if not np.all(np.isfinite(out)) or np.linalg.eigvalsh(out).min() <= 0.0:
+        raise InputError("consistency: corrected covariance is not positive definite")
+    return out
+
+
+DEFAULT_MODEL = ConsistencyModel(correlation_m=1.5, alpha=0.7937)
+"""Maximum likelihood on the tuning seeds 1 and 2 of ``alfa_turku_perturbed`` at simulator noise
+1.0 (every 10th frame: 123 fixes), grid :data:`CORRELATION_GRID_M` x :data:`ALPHA_GRID`::
+
+    fbnav experiment covariance --tune-seeds 1 2 --seeds --noise-scale 0 1 1.5 --every 10 \
+        --records cov_tune.json --fit
+
+Checked (never fitted) on seeds 3, 4, 5 and at 0x / 1.5x noise: ``docs/experiments.md``. It was
+fitted at one appearance level (``perturbed``) and 40 m AGL; at ``same`` it is conservative (no
+scene change there), at ``hard`` measure before trusting it."""
+
+
+class ConsistentLocalizer:
+    """A localiser whose fixes carry the :class:`ConsistencyModel`'s covariance.
+
+    ``inner`` must keep its last registration in ``inner.last`` (the robust matcher does); a fix
+    without a matching registration (e.g. from another matcher) is returned unchanged.
+    """
+
+    def __init__(self, inner: Localizer, model: ConsistencyModel = DEFAULT_MODEL) -> None:
+        self.inner, self.model = inner, model
+        self.name = inner.name
+
+    def locate(self, frame: CameraFrame, prior: LocalizerPrior) -> VisionFix | NoFix:
+        result = self.inner.locate(frame, prior)
+        reg = getattr(self.inner, "last", None)
+        if isinstance(result, VisionFix) and reg is not None and hasattr(reg, "solution") \
+                and math.isclose(reg.solution.north_m, result.north_m, abs_tol=1e-6) \
+                and math.isclose(reg.solution.east_m, result.east_m, abs_tol=1e-6):
+            return self.model.correct(result, reg, prior)
+        return result
+
+
+# --------------------------------------------------------------------------------------------------
+# Fitting (tuning seeds only)
+# --------------------------------------------------------------------------------------------------
+
+
+@dataclass(frozen=True, slots=True)
+class FitSample:
+    """What a fit needs of one fix: N/E error (m), the solve's full covariance, the inliers'
+    ground points (m), the prior's attitude sigmas (rad, rad, m) — or, for a 3×3 solve, the fix
+    and pixel covariances."""
+
+    err_ne_m: tuple[float, float]
+    covariance_full: FloatArray
+    ground_ne_m: FloatArray
+    attitude_sigmas: tuple[float, float, float] | None
+    pixel_covariance: FloatArray | None = None
+    fix_covariance: FloatArray | None = None
+
+
+CORRELATION_GRID_M = (0.0, 0.5, 1.0, 1.5, 2.0, 3.0, 4.0, 6.0, 8.0, 12.0, 16.0)
+ALPHA_GRID = tuple(float(a) for a in np.round(np.geomspace(0.5, 8.0, 25), 4))
+
+
+def negative_log_likelihood(model: ConsistencyModel, samples: Sequence[FitSample]) -> float:
+    """Gaussian NLL of the samples' north/east errors under ``model`` (constants dropped)."""
+    fr = [effective_fraction(s.ground_ne_m, model.correlation_m) for s in samples]
+    return _nll(model.alpha, fr, samples)
+
+
+def _nll(alpha: float, fractions: Sequence[float], samples: Sequence[FitSample]) -> float:
+    total = 0.0
+    for f, s in zip(fractions, samples, strict=True):
+        P = scaled_covariance(inflation(alpha, f), s.covariance_full, s.attitude_sigmas,
+                              s.pixel_covariance, s.fix_covariance)[:2, :2]
+        e = np.asarray(s.err_ne_m, dtype=float)
+        total += 0.5 * (float(e @ np.linalg.solve(P, e)) + math.log(float(np.linalg.det(P))))
+    return total
+
+
+def fit_model(samples: Sequence[FitSample],
+              correlation_grid_m: Sequence[float] = CORRELATION_GRID_M,
+              alpha_grid: Sequence[float] = ALPHA_GRID) -> ConsistencyModel:
+    """Maximum-likelihood ``(correlation_m, alpha)`` on a grid (fit on tuning seeds only)."""
+    if len(samples) < 10:
+        raise InputError(f"consistency fit: {len(samples)} fixes is too few (need >= 10)")
+    best: tuple[float, ConsistencyModel] | None = None
+    for L in correlation_grid_m:
+        fr = [effective_fraction(s.ground_ne_m, float(L)) for s in samples]
+        for a in alpha_grid:
+            nll = _nll(float(a), fr, samples)
+            if best is None or nll < best[0]:
+                best = (nll, ConsistencyModel(float(L), float(a)))
+    assert best is not None
+    return best[1]
