@@ -180,6 +180,11 @@ def test_same_inputs_give_the_same_fix(world: dict) -> None:
     assert isinstance(a, VisionFix) and isinstance(b, VisionFix)
     assert (a.north_m, a.east_m, a.yaw_rad) == (b.north_m, b.east_m, b.yaw_rad)
     assert np.array_equal(a.covariance, b.covariance)
+    # the registration record carries the CPU time of every stage (what bench vision reports)
+    timing = loc.last.timing_ms if loc.last is not None else {}
+    stages = ("footprint", "rectify", "detect", "map", "match", "msac", "solve")
+    assert set(stages) <= set(timing) and all(timing[k] >= 0.0 for k in stages)
+    assert sum(timing[k] for k in stages) <= a.quality.time_ms + 1.0
 
 
 def test_result_dict_has_everything_locate_json_needs(world: dict) -> None:
@@ -331,3 +336,79 @@ def test_constructor_knobs_live_in_the_config(world: dict) -> None:
         RobustLocalizer(world["map"], world["camera"], no_such_knob=1)
     with pytest.raises(InputError, match="max_raster_px"):
         RobustLocalizer(world["map"], world["camera"], VisionConfig(max_raster_px=5))
+
+
+# ------------------------------------------------------------------------------ speed rewrites
+# The fast paths must reproduce what they replace: the closed-form footprint outline against
+# vision.footprint.footprint_polygon, the vectorised bucket preparation of match_gated against a
+# plain per-bucket loop with the same candidate sets.
+
+
+def test_footprint_outline_matches_footprint_polygon() -> None:
+    from vision.footprint import footprint_polygon
+    from vision.localize.view import footprint_outline
+
+    cam = CameraModel.default()
+    rng = np.random.default_rng(7)
+    crossings = 0
+    for _ in range(400):
+        roll, pitch, yaw = rng.uniform(-0.9, 0.9), rng.uniform(-0.9, 0.9), rng.uniform(-3.1, 3.1)
+        h = float(rng.uniform(5.0, 500.0))
+        R = nav_R_body_from_euler(roll, pitch, yaw)
+        ne = (float(rng.uniform(-50, 50)), float(rng.uniform(-50, 50)))
+        ref = footprint_polygon(cam, R, ne, h, 600.0, 8.0)
+        got = footprint_outline(cam, R, ne, h, 600.0, 8.0)
+        assert got.shape == ref.shape
+        if len(ref):
+            np.testing.assert_allclose(got, ref, atol=1e-6)
+            # an outline with cut-circle points: some vertex at the cut radius from the nadir
+            crossings += int(len(ref) != 64)
+    assert crossings > 50  # the horizon-cut path was exercised, not only the all-valid one
+
+
+def _match_gated_reference(q_ne, q_desc, radius, train, ratio, bucket_m):  # type: ignore[no-untyped-def]
+    """The per-bucket loop match_gated replaced (same buckets, boxes and candidate order)."""
+    key = np.floor(q_ne / bucket_m).astype(np.int64)
+    out_q, out_t, out_d = [], [], []
+    t_order = np.argsort(train.ne_m[:, 0], kind="stable")
+    for k in np.unique(key, axis=0):
+        qs = np.flatnonzero(np.all(key == k, axis=1))
+        r = radius[qs].max()
+        n_lo, n_hi = q_ne[qs, 0].min() - r, q_ne[qs, 0].max() + r
+        e_lo, e_hi = q_ne[qs, 1].min() - r, q_ne[qs, 1].max() + r
+        tn, te = train.ne_m[t_order, 0], train.ne_m[t_order, 1]
+        sel = t_order[(tn >= n_lo) & (tn <= n_hi) & (te >= e_lo) & (te <= e_hi)]
+        if len(sel) < 2:
+            continue
+        d, idx = cv2.batchDistance(q_desc[qs], train.descriptors[sel], cv2.CV_32S,
+                                   normType=cv2.NORM_HAMMING, K=2)
+        ok = d[:, 0] < ratio * d[:, 1]
+        out_q += qs[ok].tolist()
+        out_t += sel[idx[ok, 0]].tolist()
+        out_d += d[ok, 0].tolist()
+    order = np.argsort(out_q)
+    return np.asarray(out_q)[order], np.asarray(out_t)[order], np.asarray(out_d, float)[order]
+
+
+def test_match_gated_equals_the_per_bucket_loop() -> None:
+    from vision.localize.features import GroundFeatures, match_gated
+
+    rng = np.random.default_rng(11)
+    base = rng.integers(0, 256, (600, 32), dtype=np.uint8)
+    train = GroundFeatures(rng.uniform(-200, 200, (600, 2)), np.ones(600), base)
+    # queries: noisy copies of some map features (a few bits flipped) near their positions
+    pick = rng.choice(600, 250, replace=False)
+    q_desc = base[pick].copy()
+    flips = rng.integers(0, 256, (250, 32), dtype=np.uint8) & rng.integers(0, 256, (250, 32),
+                                                                           dtype=np.uint8)
+    q_desc ^= flips & np.uint8(0x11)
+    q_ne = train.ne_m[pick] + rng.normal(0, 3.0, (250, 2))
+    radius = rng.uniform(8.0, 40.0, 250)
+    got = match_gated(q_ne, q_desc, radius, train, cv2.NORM_HAMMING, 0.8, 48.0)
+    order = np.argsort(got.query)
+    ref_q, ref_t, ref_d = _match_gated_reference(q_ne, q_desc, radius, train, 0.8, 48.0)
+    assert len(ref_q) > 100  # most noisy copies find their original
+    np.testing.assert_array_equal(got.query[order], ref_q)
+    np.testing.assert_array_equal(got.train[order], ref_t)
+    np.testing.assert_array_equal(got.distance[order], ref_d)
+    assert np.mean(got.train == pick[got.query]) > 0.9  # and they are the right ones

@@ -6,7 +6,9 @@ they would be in flight). The frames come from the simulated camera (appearance 
 an orbit over the procedural map; the prior is the true pose with its position offset by a seeded
 3 m error and the attitude by 0.5° / 2° (roll-pitch / yaw). Wall time per call
 (``time.perf_counter``, the target's measure) and the calling thread's CPU time
-(``time.thread_time``, which a loaded machine inflates much less) are both reported.
+(``time.thread_time``, which a loaded machine inflates much less) are both reported, and for the
+robust matcher the median thread CPU of each stage (``Registration.timing_ms``: footprint,
+rectify, detect, map, match, msac, solve; frames that fail early report fewer stages).
 
 :func:`bench_reloc` times relocalisation over a whole map with and without a map feature index
 (``fbnav map index MAP --measure-reloc N``).
@@ -80,11 +82,15 @@ def bench_vision(n_frames: int = 40, matchers: tuple[str, ...] = ("robust", "pap
         for frame, prior, _ in frames:  # warm-up pass (caches), untimed
             loc.locate(frame, prior)
         times, cpu, errors, fixes = [], [], [], 0
+        stages: dict[str, list[float]] = {}
         for frame, prior, ne in frames:
             t0, c0 = time.perf_counter(), time.thread_time()
             result = loc.locate(frame, prior)
             times.append(1e3 * (time.perf_counter() - t0))
             cpu.append(1e3 * (time.thread_time() - c0))
+            reg = getattr(loc, "last", None)  # the robust matcher's stage CPU times
+            for stage, ms in getattr(reg, "timing_ms", {}).items():
+                stages.setdefault(stage, []).append(ms)
             if isinstance(result, VisionFix):
                 fixes += 1
                 errors.append(math.hypot(result.north_m - ne[0], result.east_m - ne[1]))
@@ -92,6 +98,7 @@ def bench_vision(n_frames: int = 40, matchers: tuple[str, ...] = ("robust", "pap
         out[name] = {
             "median_ms": float(np.median(ms)), "p99_ms": float(np.percentile(ms, 99)),
             "cpu_median_ms": float(np.median(cpu)), "cpu_p99_ms": float(np.percentile(cpu, 99)),
+            "cpu_stage_median_ms": {k: float(np.median(v)) for k, v in stages.items()},
             "fix_rate": fixes / n_frames,
             "mean_error_m": float(np.mean(errors)) if errors else None,
             "meets_target": bool(np.median(ms) <= TARGET_MEDIAN_MS

@@ -22,7 +22,9 @@ from fusion.localizer import LocalizerPrior
 from fusion.rotations import wrap_pi
 from fusion.types import NoFixReason, VisionFix
 from vision.localize.features import GroundFeatures, Matches, match_annulus
-from vision.localize.robust import _EMPTY, FloatArray, RobustLocalizer, _Margins, _Reject
+from vision.localize.matching import EMPTY_MATCHES as _EMPTY
+from vision.localize.matching import SearchMargins
+from vision.localize.robust import FloatArray, RobustLocalizer, _Reject
 from vision.localize.solve import ransac_similarity
 
 IntArray = NDArray[np.intp]
@@ -47,7 +49,7 @@ def relocalise(loc: RobustLocalizer, gray: NDArray[np.uint8], prior: LocalizerPr
     centres = np.array([(n, e) for n in np.arange(box[0] + step / 2, box[1] + step / 2, step)
                         for e in np.arange(box[2] + step / 2, box[3] + step / 2, step)])
     centres = centres[np.argsort(np.hypot(*(centres - ne).T))][: loc.max_reloc_windows]
-    m = _Margins.of(prior, cfg.search_sigma)
+    m = SearchMargins.of(prior, cfg.search_sigma)
     delta = step * math.sqrt(0.5) + 0.05 * r_fp + m.att_rad * (h * h + r_fp**2) / h + 5.0
     tau = cfg.ransac_threshold_px * 2.0 * g + 0.5 * m.att_1sigma_rad * (h * h + rho**2) / h
     need = max(6, cfg.min_inliers // 2)  # a window only proposes; the registration verifies

@@ -57,9 +57,20 @@ mean 1.1 m, 95 % coverage 0.86 (overconfident: correlated scene errors are not m
 (``fbnav bench vision``, thread CPU per warm frame, session 2, loaded VM): 31 ms with the session-1
 settings (1500 Harris-ranked ORB features) -> 25 ms with 1000 FAST-ranked features (map density
 held by ``map_features_per_cell``), mean error 0.45 -> 0.38 m; on ``alfa_turku_perturbed``
-open-loop fix rate 0.93 -> 0.94, mean error 0.58 -> 0.46 m. Of the 25 ms: ORB ~6-7,
-rectification + footprint ~3-4, matching ~7 (bucketed ``batchDistance``; most of it per-bucket
-Python overhead), MSAC ~1, solve ~4 (numpy call overhead at N ~ 200). The 10 ms target is not met.
+open-loop fix rate 0.93 -> 0.94, mean error 0.58 -> 0.46 m. Per stage (``Registration.timing_ms``,
+loaded VM, median ms): footprint + coverage ~1.3 (was ~2.1 with the bisection footprint: now
+:func:`~vision.localize.view.footprint_outline`), rectification ~2.3 (``warpPerspective`` ~1.8 of
+it), ORB ~6.7, map query ~0.6, matching ~7.8 (``cv2.batchDistance`` pairs at ~13.5 ns each, see
+:mod:`vision.localize.matching`), MSAC ~0.9, solve ~4.6 (numpy call overhead: 1.2 ms a
+``solve_pose`` at 60 points, 1.5 at 200). The 10 ms target is not met; what was tried and
+measured is in the session-2 speed report. Fewer camera features (700) or a higher FAST
+threshold (10, camera only or camera and map) cut ~1-2 ms but lose fix rate on the Turku ALFA
+replay (0.94 -> 0.92).
+
+Modules: :mod:`vision.localize.view` (frame, footprint, coverage), :mod:`~vision.localize.features`
+(detection, map grid, gated matching, rectification), :mod:`~vision.localize.matching` (search
+margins, the matching stages), :mod:`~vision.localize.solve`, :mod:`~vision.localize.reloc`,
+:mod:`~vision.localize.registration` (registration records, JSON).
 """
 
 from __future__ import annotations
@@ -67,11 +78,9 @@ from __future__ import annotations
 import dataclasses
 import math
 import time
-from dataclasses import dataclass, field
-from functools import lru_cache
+from dataclasses import dataclass
 from typing import Any
 
-import cv2
 import numpy as np
 from numpy.typing import NDArray
 
@@ -81,7 +90,7 @@ from fusion.localizer import LocalizerPrior
 from fusion.rotations import nav_R_body_from_euler, wrap_pi
 from fusion.types import CameraFrame, FixQuality, NoFix, NoFixReason, VisionFix
 from vision.camera import CameraModel
-from vision.footprint import cut_sine, footprint_polygon, grid_rays, image_from_ground_homography
+from vision.footprint import footprint_polygon, image_from_ground_homography
 from vision.localize.features import (
     DetectorSpec,
     Features,
@@ -93,9 +102,11 @@ from vision.localize.features import (
     detect,
     frame_sharpness,
     look_azimuth,
-    match_gated,
     rectify_gray,
 )
+from vision.localize.matching import SearchMargins, StageSettings, match_and_verify
+from vision.localize.registration import Correspondences, Registration
+from vision.localize.registration import result_as_dict as result_as_dict  # re-export (fbnav locate)
 from vision.localize.solve import (
     PoseSolution,
     Similarity,
@@ -104,9 +115,15 @@ from vision.localize.solve import (
     inflate,
     normalized_sq,
     pixel_covariances,
-    pixel_ground_size_m,
-    ransac_similarity,
     solve_pose,
+)
+from vision.localize.view import Reject as _Reject
+from vision.localize.view import (
+    body_R_cam,
+    footprint_outline,
+    median_footprint_m,
+    read_gray,
+    valid_overlap,
 )
 from vision.maps.base import Coverage, GeoMap
 from vision.maps.index import (
@@ -119,83 +136,6 @@ from vision.maps.index import (
 )
 
 FloatArray = NDArray[np.float64]
-_EMPTY = Matches(np.zeros(0, np.intp), np.zeros(0, np.intp), np.zeros(0))
-
-
-@dataclass(frozen=True, slots=True, eq=False)
-class Registration:
-    """What the last registration saw (plots, benchmarks, debugging; not part of the fix):
-    camera pixels ``uv_px`` and map ground points ``ground_ne_m`` of the matches, the final
-    ``inliers``, the rectification ``gsd_m``, keypoint counts, and stage CPU times (ms)."""
-
-    uv_px: FloatArray
-    ground_ne_m: FloatArray
-    inliers: NDArray[np.bool_]
-    gsd_m: float
-    camera_keypoints: int
-    map_keypoints: int
-    similarity: Similarity
-    solution: PoseSolution
-    timing_ms: dict[str, float] = field(default_factory=dict)
-
-
-@dataclass(frozen=True, slots=True, eq=False)
-class Correspondences:
-    """The inlier correspondences of one registration (for camera calibration).
-
-    ``uv_px`` (K, 2) pixels in the **original (distorted)** camera image (OpenCV convention,
-    origin at the centre of the top-left pixel); ``ground_ne_m`` (K, 2) the ground points
-    (north, east metres in the map's NED frame, on the flat ground) of the matched map features;
-    ``result`` the fix (or no-fix) the same call produced. Empty (0, 2) arrays unless ``result``
-    is a :class:`~fusion.types.VisionFix`.
-    """
-
-    uv_px: FloatArray
-    ground_ne_m: FloatArray
-    result: VisionFix | NoFix
-
-
-class _Reject(Exception):  # noqa: N818 (internal control flow, never escapes locate)
-    def __init__(self, reason: NoFixReason, detail: str, **quality: Any) -> None:
-        super().__init__(detail)
-        self.reason, self.detail, self.quality = reason, detail, quality
-
-
-@lru_cache(maxsize=4)
-def _undistort_maps(camera: CameraModel) -> tuple[NDArray[np.float32], NDArray[np.float32]]:
-    return cv2.initUndistortRectifyMap(camera.K, camera.dist_coeffs, None, camera.K,
-                                       (camera.width, camera.height), cv2.CV_32FC1)
-
-
-@dataclass(frozen=True, slots=True)
-class _Margins:
-    """Search-region sizes from the prior: ``k``-sigma position (m), yaw, attitude (rad), height
-    (m); the 1-sigma attitude; the similarity scale bounds."""
-
-    position_m: float
-    yaw_rad: float
-    att_rad: float
-    att_1sigma_rad: float
-    height_m: float
-    scale_lo: float
-    scale_hi: float
-
-    @classmethod
-    def of(cls, prior: LocalizerPrior, k: float) -> _Margins:
-        h = prior.height_agl_m
-        sig = math.sqrt(max(float(np.linalg.eigvalsh(prior.covariance_ne).max()), 0.0))
-        att = max(prior.sigma_roll_rad, prior.sigma_pitch_rad)
-        dh = k * prior.sigma_height_m
-        lo = max(0.5, (h - dh) / h - 0.1)
-        hi = min(2.0, (h + dh) / max(h - dh, 0.5 * h) + 0.1)
-        return cls(k * sig, min(k * prior.sigma_yaw_rad, math.pi), k * att, att, dh, 1 / hi, 1 / lo)
-
-    def radius(self, rho: FloatArray, h: float) -> FloatArray:
-        """Ground search radius (m) at horizontal range ``rho`` from the nadir: root-sum-square of
-        the displacements of position, yaw (``rho dyaw``), roll/pitch (``datt (h^2 + rho^2) / h``)
-        and height (``dh rho / h``) errors."""
-        return np.sqrt(self.position_m**2 + (rho * min(self.yaw_rad, 1.0)) ** 2
-                       + (self.att_rad * (h * h + rho**2) / h) ** 2 + (self.height_m * rho / h) ** 2)
 
 
 @dataclass(frozen=True, slots=True, eq=False)
@@ -257,9 +197,6 @@ class RobustLocalizer:
         self.coarse_features, self.min_sharpness = cfg.coarse_features, cfg.min_sharpness
         self.max_reloc_windows, self.reloc_features = cfg.max_reloc_windows, cfg.reloc_features
         self.seed = int(seed)
-        #: bucket sizes (m) of the wide and the guided matching stage, measured best on the VM
-        #: (~50-100 us of numpy per bucket against ~12 ns per descriptor pair)
-        self.bucket_m = (64.0, 48.0)
         self._map_gsd_m = geo_map.gsd_m
         self._grids: dict[int, MapFeatureGrid] = {}
         self._detector = self.spec.create(cfg.max_features)
@@ -324,7 +261,8 @@ class RobustLocalizer:
         if len(poly) < 3:
             raise InputError(f"robust localiser: no ground in view at {height_agl_m} m")
         up = look_azimuth((R @ cam.body_R_cam)[:, 2], 0.0)
-        g = max(_median_footprint_m(cam, R, height_agl_m, cfg),
+        g = max(median_footprint_m(cam, R, height_agl_m, cfg.max_slant_range_m,
+                                   cfg.min_depression_deg),
                 math.sqrt(box_area_m2(poly, up) / self.max_raster_px))
         level = self._level_for(g)
         return level, level + 1
@@ -338,27 +276,7 @@ class RobustLocalizer:
 
     # ------------------------------------------------------------------------------ stages
     def _read_frame(self, frame: CameraFrame) -> NDArray[np.uint8]:
-        img, cam = getattr(frame, "image", None), self.camera
-        if not isinstance(img, np.ndarray) or img.dtype != np.uint8 or img.size == 0:
-            raise _Reject(NoFixReason.UNREADABLE_FRAME, "image is not a non-empty uint8 array")
-        if img.ndim == 3 and img.shape[2] == 3:
-            gray = cv2.cvtColor(img, cv2.COLOR_BGR2GRAY)
-        elif img.ndim == 2:
-            gray = img
-        else:
-            raise _Reject(NoFixReason.UNREADABLE_FRAME, f"image shape {img.shape} is not H×W(×3)")
-        if gray.shape != (cam.height, cam.width):
-            raise _Reject(NoFixReason.UNREADABLE_FRAME, f"image is {gray.shape[1]}x"
-                          f"{gray.shape[0]}, camera is {cam.width}x{cam.height}")
-        mean, std = cv2.meanStdDev(gray)
-        if float(gray.max()) < 12 or float(mean[0, 0]) < 4.0:
-            raise _Reject(NoFixReason.UNREADABLE_FRAME, "black frame")
-        if float(std[0, 0]) < 2.0:
-            raise _Reject(NoFixReason.FEATURELESS, f"uniform frame (grey std {std[0, 0]:.2f})")
-        if cam.has_distortion:
-            mx, my = _undistort_maps(cam)
-            gray = cv2.remap(gray, mx, my, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
-        return gray
+        return read_gray(frame, self.camera)
 
     def _level_for(self, gsd_m: float) -> int:
         return max(0, int(math.ceil(2.0 * math.log2(max(gsd_m, 1e-9) / self._map_gsd_m) - 0.05)))
@@ -379,21 +297,30 @@ class RobustLocalizer:
             self._grids[level] = grid
         return grid
 
-    def _view(self, gray: NDArray[np.uint8], prior: LocalizerPrior, coarsen: int) -> _View:
-        """Footprint, level, rectification and detection at the prior pose."""
-        cfg, cam = self.config, self.camera
+    def _view(self, gray: NDArray[np.uint8], prior: LocalizerPrior, coarsen: int,
+              timing: dict[str, float] | None = None) -> _View:
+        """Footprint, level, rectification and detection at the prior pose (stage CPU ms added
+        to ``timing``: footprint, rectify, detect)."""
+        cfg, cam, t = self.config, self.camera, time.thread_time()
         R = nav_R_body_from_euler(prior.roll_rad, prior.pitch_rad, prior.yaw_rad)
         ne, h = (prior.north_m, prior.east_m), prior.height_agl_m
-        poly = footprint_polygon(cam, R, ne, h, cfg.max_slant_range_m, cfg.min_depression_deg)
+        poly = footprint_outline(cam, R, ne, h, cfg.max_slant_range_m, cfg.min_depression_deg)
         if len(poly) < 3:
             raise _Reject(NoFixReason.ABOVE_HORIZON, "no ground inside the horizon cut in view")
-        up = look_azimuth((R @ cam.body_R_cam)[:, 2], prior.yaw_rad)
-        g_need = max(_median_footprint_m(cam, R, h, cfg),
+        up = look_azimuth((R @ body_R_cam(cam))[:, 2], prior.yaw_rad)
+        g_need = max(median_footprint_m(cam, R, h, cfg.max_slant_range_m, cfg.min_depression_deg),
                      math.sqrt(box_area_m2(poly, up) / self.max_raster_px))
         grid = self._grid(self._level_for(g_need) + coarsen)
+        t1 = time.thread_time()
         view = rectify_gray(gray, image_from_ground_homography(cam, R, ne, h), poly, grid.gsd_m,
                             8, up)
+        t2 = time.thread_time()
         feats = detect(self.spec, self._detector, view.gray, view.mask)
+        if timing is not None:
+            t3 = time.thread_time()
+            timing["footprint"] = timing.get("footprint", 0.0) + (t1 - t) * 1e3
+            timing["rectify"] = (t2 - t1) * 1e3
+            timing["detect"] = (t3 - t2) * 1e3
         if len(feats) < self.min_keypoints:
             raise _Reject(NoFixReason.FEATURELESS, f"{len(feats)} keypoints in the camera view "
                           f"(need {self.min_keypoints})")
@@ -406,12 +333,12 @@ class RobustLocalizer:
         cfg, timing = self.config, {}
         t = time.thread_time()
         overlap = self._check_coverage(prior, strict=not wide)
+        timing["footprint"] = _lap(t)  # coverage check + footprint (+ the view's, below)
         try:
-            v = self._view(gray, prior, 0)
+            v = self._view(gray, prior, 0, timing)
         except _Reject as rej:
             raise _Reject(rej.reason, rej.detail, valid_overlap=overlap) from None
-        timing["rectify+detect"] = _lap(t)
-        m = _Margins.of(prior, cfg.search_sigma)
+        m = SearchMargins.of(prior, cfg.search_sigma)
         radius = m.radius(v.rho, prior.height_agl_m) + 3.0 * v.grid.gsd_m
         r = float(radius.max())
         t = time.thread_time()
@@ -427,56 +354,28 @@ class RobustLocalizer:
         return self._solve(prior, t_s, v, map_f, matches, sim, inl0, overlap, m, timing)
 
     def _match(self, prior: LocalizerPrior, t_s: float, v: _View, radius: FloatArray,
-               map_f: GroundFeatures, m: _Margins, overlap: float,
+               map_f: GroundFeatures, m: SearchMargins, overlap: float,
                timing: dict[str, float]) -> tuple[Matches, Similarity, NDArray[np.bool_]]:
-        """Wide stage (strongest ``coarse_features``; all features if that fails) + MSAC, then
-        the guided stage; returns the matches, the similarity and which matches it explains."""
-        cfg, cam, g, h = self.config, self.camera, v.grid.gsd_m, prior.height_agl_m
-        f_cam = pixel_ground_size_m(v.rho, h, cam)
-        tilt = 0.5 * m.att_1sigma_rad * (h * h + v.rho**2) / h
+        """:func:`~vision.localize.matching.match_and_verify` at this view; rejects when no
+        stage verifies."""
+        cfg = self.config
         rng = np.random.default_rng(np.random.SeedSequence([self.seed, int(abs(t_s) * 1e3)]))
-
-        def tau_of(mt: Matches) -> FloatArray:  # MSAC threshold (m): both detections + tilt slack
-            q, tr = mt.query, mt.train
-            return cfg.ransac_threshold_px * np.hypot(np.maximum(g * v.feats.scale[q], f_cam[q]),
-                                                      g * map_f.scale[tr]) + tilt[q]
-
-        stages = [np.arange(len(v.feats))]
-        if self.coarse_features < len(v.feats):
-            stages.insert(0, np.argsort(-v.feats.response)[: self.coarse_features])
-        sim, first = None, _EMPTY
-        for sel in stages:
-            mt = match_gated(v.ne[sel], v.feats.descriptors[sel], radius[sel], map_f,
-                             self.spec.norm, cfg.ratio_test, self.bucket_m[0])
-            first = Matches(sel[mt.query], mt.train, mt.distance)
-            if len(first) >= cfg.min_inliers:
-                t = time.thread_time()
-                sim = ransac_similarity(v.ne[first.query], map_f.ne_m[first.train], tau_of(first),
-                                        rng, (m.scale_lo, m.scale_hi), m.yaw_rad + 0.05,
-                                        min_separation_m=max(5.0 * g, 2.0))
-                timing["msac"] = timing.get("msac", 0.0) + _lap(t)
-                if sim is not None and np.count_nonzero(sim.inliers) >= cfg.min_inliers:
-                    break
-                sim = None
+        s = StageSettings(cfg.ratio_test, cfg.ransac_threshold_px, cfg.min_inliers,
+                          self.coarse_features, self.spec.norm)
+        matches, sim, inl = match_and_verify(
+            v.ne, v.feats.scale, v.feats.descriptors, v.feats.response, v.rho, radius, map_f,
+            v.grid.gsd_m, prior.height_agl_m, self.camera, m, s, rng, timing, time.thread_time)
         if sim is None:
-            n = len(first)
+            n = len(matches)
             what = f"{n} putative matches" if n < cfg.min_inliers else \
                 f"too few RANSAC inliers among {n} matches"
             raise _Reject(NoFixReason.TOO_FEW_INLIERS, f"{what} (need {cfg.min_inliers})",
                           matches=n, valid_overlap=overlap)
-        pred = sim.apply(v.ne)
-        reach = 2.0 * (cfg.ransac_threshold_px * math.sqrt(2.0)
-                       * np.maximum(g * v.feats.scale, f_cam) + tilt) + 2.0 * g
-        guided = match_gated(pred, v.feats.descriptors, reach, map_f, self.spec.norm,
-                             cfg.ratio_test, self.bucket_m[1])
-        if len(guided) < len(first):
-            return first, sim, sim.inliers
-        err = np.hypot(*(pred[guided.query] - map_f.ne_m[guided.train]).T)
-        return guided, sim, err < tau_of(guided)
+        return matches, sim, inl
 
     def _solve(self, prior: LocalizerPrior, t_s: float, v: _View, map_f: GroundFeatures,
                matches: Matches, sim: Similarity, inl: NDArray[np.bool_], overlap: float,
-               m: _Margins, timing: dict[str, float]) -> VisionFix:
+               m: SearchMargins, timing: dict[str, float]) -> VisionFix:
         """Pixel-space least squares from the similarity's start, inlier re-selection, covariance."""
         cfg, cam, g, h = self.config, self.camera, v.grid.gsd_m, prior.height_agl_m
         t = time.thread_time()
@@ -538,17 +437,13 @@ class RobustLocalizer:
 
     def _check_coverage(self, prior: LocalizerPrior, strict: bool) -> float:
         """Valid share of the prior footprint (24×24 image samples inside the horizon cut)."""
-        cfg, cam, h = self.config, self.camera, prior.height_agl_m
+        cfg = self.config
         R = nav_R_body_from_euler(prior.roll_rad, prior.pitch_rad, prior.yaw_rad)
-        _, rays = grid_rays(cam, 24)
-        nav = rays @ (R @ cam.body_R_cam).T
-        nav = nav[nav[:, 2] >= cut_sine(h, cfg.max_slant_range_m, cfg.min_depression_deg)]
-        if len(nav) == 0:
+        got = valid_overlap(self.geo_map, self.camera, R, (prior.north_m, prior.east_m),
+                            prior.height_agl_m, cfg.max_slant_range_m, cfg.min_depression_deg)
+        if got is None:
             raise _Reject(NoFixReason.ABOVE_HORIZON, "no ground inside the horizon cut in view")
-        s = h / nav[:, 2]
-        codes = self.geo_map.coverage_at_ne(np.stack([prior.north_m + s * nav[:, 0],
-                                                      prior.east_m + s * nav[:, 1]], axis=1))
-        overlap = float(np.count_nonzero(codes == Coverage.VALID)) / len(codes)
+        overlap, codes = got
         if strict and overlap < self.min_valid_overlap:
             invalid = codes[codes != Coverage.VALID]
             off = np.count_nonzero(invalid == Coverage.OFF_MAP) >= 0.5 * len(invalid)
@@ -586,44 +481,8 @@ def _check_prior(prior: LocalizerPrior) -> None:
         raise InputError(f"robust localiser: prior height {prior.height_agl_m} m must be positive")
 
 
-def _median_footprint_m(cam: CameraModel, R: FloatArray, h: float, cfg: VisionConfig) -> float:
-    """Median ``sqrt(ground area)`` of a camera pixel inside the horizon cut (m)."""
-    _, rays = grid_rays(cam, 16)
-    down = rays @ (R @ cam.body_R_cam)[2]
-    ok = down >= cut_sine(h, cfg.max_slant_range_m, cfg.min_depression_deg)
-    if not ok.any():
-        return h / cam.fx
-    return float(np.median((h / down[ok]) / (cam.fx * rays[ok, 2] * np.sqrt(down[ok]))))
-
-
 def _min_spread_m(ne: FloatArray) -> float:
     """Standard deviation of points along their least spread direction (m)."""
     if len(ne) < 3:
         return 0.0
     return float(math.sqrt(max(float(np.linalg.eigvalsh(np.cov(ne.T))[0]), 0.0)))
-
-
-def result_as_dict(result: VisionFix | NoFix, geo_map: GeoMap) -> dict[str, Any]:
-    """Everything ``fbnav locate --json`` prints, as plain data (covariance order stated)."""
-    q, is_fix = result.quality, isinstance(result, VisionFix)
-    out: dict[str, Any] = {
-        "status": "fix" if is_fix else "no_fix",
-        "reason": None if isinstance(result, VisionFix) else str(result.reason),
-        "detail": "" if isinstance(result, VisionFix) else result.detail,
-        "inliers": q.inliers, "matches": q.matches, "inlier_ratio": q.inlier_ratio,
-        "reprojection_rms_px": None if math.isnan(q.reprojection_rms_px) else q.reprojection_rms_px,
-        "valid_overlap": q.valid_overlap, "time_ms": q.time_ms, "matcher": q.matcher,
-        "t_s": result.t_s,
-    }
-    if isinstance(result, VisionFix):
-        lat, lon = (float(v) for v in geo_map.latlon_from_ne(np.array([result.north_m,
-                                                                         result.east_m])))
-        out.update({
-            "lat_deg": lat, "lon_deg": lon, "north_m": result.north_m, "east_m": result.east_m,
-            "yaw_deg": None if result.yaw_rad is None else math.degrees(result.yaw_rad),
-            "covariance": result.covariance.tolist(),
-            "covariance_order": ("north_m, east_m, yaw_rad (m^2, m*rad, rad^2)"
-                                 if result.yaw_rad is not None else "north_m, east_m (m^2)"),
-            "eph_m": result.eph_m,
-        })
-    return out
