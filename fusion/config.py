@@ -72,6 +72,7 @@ class VisionConfig:
     feature_index: str = _f("auto", "map feature index (fbnav map index): auto = use a valid cached index if present, require = build it when missing, off = never", choices=("auto", "require", "off"))
     feature_cache_dir: str = _f("", "folder of map feature indexes (empty: $XDG_CACHE_HOME/fbnav/feature-index, else ~/.cache/fbnav/feature-index)")
     dem: str = _f("", "terrain under the map: GeoTIFF DEM (m AMSL) or builtin:slope?.../builtin:hill?...; empty = flat; see docs/terrain.md")
+    consistency: bool = _f(True, "robust matcher: inflate each fix covariance for correlated feature errors (vision/localize/consistency.py, fitted on tuning seeds only; docs/experiments.md); false: the raw solve covariance")
     slope_check: bool = _f(False, "without a DEM, test accepted fixes for a slope the flat ground model cannot explain and warn once (TerrainSlopeWarning; costs a re-solve per fix; docs/terrain.md)")
 
 

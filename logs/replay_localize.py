@@ -62,6 +62,8 @@ def make_localizer(config: FbnavConfig, geo_map: GeoMap, camera: CameraModel) ->
     localiser in a :class:`~vision.localize.terrain_localizer.TerrainLocalizer`; without a DEM,
     ``vision.slope_check`` wraps it in a :class:`~vision.localize.terrain_localizer.SlopeMonitor`
     (docs/terrain.md). Both need the robust matcher (one-line :class:`InputError` otherwise).
+    ``vision.consistency`` (default on) wraps the flat-ground robust localiser in a
+    :class:`~vision.localize.consistency.ConsistentLocalizer` (correlated-feature covariance).
     """
     v = config.vision
     if v.matcher == "paper":
@@ -81,11 +83,16 @@ def make_localizer(config: FbnavConfig, geo_map: GeoMap, camera: CameraModel) ->
         terrain = load_terrain(v.dem, geo_map)
         if not terrain.is_flat:
             return TerrainLocalizer(robust, terrain, camera)
-    elif v.slope_check:
+    inner: Localizer = robust
+    if v.slope_check:
         from vision.localize.terrain_localizer import SlopeMonitor
 
-        return SlopeMonitor(robust)
-    return robust
+        inner = SlopeMonitor(robust)
+    if v.consistency:
+        from vision.localize.consistency import DEFAULT_MODEL, ConsistentLocalizer
+
+        inner = ConsistentLocalizer(inner, DEFAULT_MODEL, source=robust)
+    return inner
 
 
 # --------------------------------------------------------------------------------------------------

@@ -22,6 +22,7 @@ from fusion.types import CameraFrame, NoFix, NoFixReason, VisionFix
 from logs.cli import build_parser
 from logs.replay_localize import make_localizer
 from vision.camera import CameraModel
+from vision.localize.consistency import ConsistentLocalizer
 from vision.localize.robust import RobustLocalizer
 from vision.localize.terrain_localizer import SlopeMonitor, TerrainLocalizer
 from vision.maps.procedural import procedural_map
@@ -156,13 +157,19 @@ def test_make_localizer_picks_the_class(world) -> None:
     geo_map, cam = world["map"], world["camera"]
     base = FbnavConfig()
     assert base.vision.dem == "" and base.vision.slope_check is False
-    assert type(make_localizer(base, geo_map, cam)) is RobustLocalizer
+    default = make_localizer(base, geo_map, cam)
+    assert isinstance(default, ConsistentLocalizer) and type(default.inner) is RobustLocalizer
+    raw = override(base, "vision.consistency", False)
+    assert type(make_localizer(raw, geo_map, cam)) is RobustLocalizer
     dem = make_localizer(override(base, "vision.dem", SLOPE), geo_map, cam)
     assert isinstance(dem, TerrainLocalizer) and dem.terrain.max_grade == pytest.approx(0.15)
-    flat = make_localizer(override(base, "vision.dem", "builtin:flat"), geo_map, cam)
+    flat = make_localizer(override(raw, "vision.dem", "builtin:flat"), geo_map, cam)
     assert type(flat) is RobustLocalizer
-    mon = make_localizer(override(base, "vision.slope_check", True), geo_map, cam)
+    mon = make_localizer(override(raw, "vision.slope_check", True), geo_map, cam)
     assert isinstance(mon, SlopeMonitor)
+    mon_c = make_localizer(override(base, "vision.slope_check", True), geo_map, cam)
+    assert isinstance(mon_c, ConsistentLocalizer) and isinstance(mon_c.inner, SlopeMonitor)
+    assert mon_c.source is mon_c.inner.inner  # the registration is read from the robust matcher
     both = override(override(base, "vision.slope_check", True), "vision.dem", SLOPE)
     assert isinstance(make_localizer(both, geo_map, cam), TerrainLocalizer)
     with pytest.raises(InputError, match="need vision.matcher = robust"):

@@ -129,7 +129,7 @@ def run_case(spec: ScenarioSpec, seed: int, noise_scales: Sequence[float], confi
     idx = list(range(0, plan0.frame_t_s.size, max(int(every), 1)))[:max_frames]
     source = camera_source(plan0)
     loc = make_localizer(dataclasses.replace(
-        config, vision=dataclasses.replace(config.vision, matcher="robust")),
+        config, vision=dataclasses.replace(config.vision, matcher="robust", consistency=False)),
         plan0.geo_map, plan0.camera)
     images = [c.image for c in frame_cases(plan0, idx, source)]
     out: list[CovRecord] = []

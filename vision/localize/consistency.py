@@ -163,17 +163,20 @@ scene change there), at ``hard`` measure before trusting it."""
 class ConsistentLocalizer:
     """A localiser whose fixes carry the :class:`ConsistencyModel`'s covariance.
 
-    ``inner`` must keep its last registration in ``inner.last`` (the robust matcher does); a fix
-    without a matching registration (e.g. from another matcher) is returned unchanged.
+    ``source`` (default ``inner``) must keep its last registration in ``source.last`` (the robust
+    matcher does; pass it explicitly when ``inner`` wraps it); a fix without a matching
+    registration (e.g. from another matcher) is returned unchanged.
     """
 
-    def __init__(self, inner: Localizer, model: ConsistencyModel = DEFAULT_MODEL) -> None:
+    def __init__(self, inner: Localizer, model: ConsistencyModel = DEFAULT_MODEL,
+                 source: object | None = None) -> None:
         self.inner, self.model = inner, model
+        self.source = inner if source is None else source
         self.name = inner.name
 
     def locate(self, frame: CameraFrame, prior: LocalizerPrior) -> VisionFix | NoFix:
         result = self.inner.locate(frame, prior)
-        reg = getattr(self.inner, "last", None)
+        reg = getattr(self.source, "last", None)
         if isinstance(result, VisionFix) and reg is not None and hasattr(reg, "solution") \
                 and math.isclose(reg.solution.north_m, result.north_m, abs_tol=1e-6) \
                 and math.isclose(reg.solution.east_m, result.east_m, abs_tol=1e-6):
