@@ -19,6 +19,9 @@ incoming commands are ignored; nothing else that changes the flight is sent (bes
 messages, fbnav sends only its own 1 Hz HEARTBEAT and STATUSTEXT announcements). Nothing is sent
 from a navigator whose newest sample is more than :data:`MAX_PROPAGATION_S` old (autopilot silent).
 
+``calibration`` (:mod:`logs.link_calibration`, ``--calibrate-online``): fed while GPS is trusted;
+once ready the link switches to the calibrated camera's localiser and frame-time shift.
+
 Threads: the main loop owns the navigator; the frame worker takes a frame from the camera, reads
 the search prior under the navigator lock, localises outside it and hands the result back; the
 main loop fuses it (:class:`logs.link_frames.PrecomputedLocalizer` answers the navigator's
@@ -70,6 +73,7 @@ from fusion.types import (
     VisionFix,
 )
 from logs import mavlink_link as ml
+from logs.link_calibration import wait_for_telemetry, write_calibration_record
 from logs.link_frames import MAX_FRAME_AGE_S, FrameFeeder, PrecomputedLocalizer
 from logs.link_output import OdometryPose, ProfileEncoder
 
@@ -122,7 +126,7 @@ class Link:
                  ground_elevation_amsl_m: float, *, localizer: Localizer | None = None,
                  frames: FrameFeeder | None = None, clock: ml.Clock | None = None,
                  sysid: int | None = None, compid: int | None = None, recorder: Any = None,
-                 spoof: SpoofSettings | None = None,
+                 spoof: SpoofSettings | None = None, calibration: Any = None,
                  on_event: Callable[[LinkEvent], None] | None = None) -> None:
         self.cfg, self.profile = config, config.link.profile
         self.conn, self.ltp, self.ground_m = connection, ltp, float(ground_elevation_amsl_m)
@@ -136,6 +140,7 @@ class Link:
 
             self.recorder = LinkRecorder(recorder, config)
         self._spoof_settings = spoof
+        self.calibration, self._frame_shift_s = calibration, 0.0
         self.counts = LinkCounts()
         self._lock = threading.Lock()
         self._results: queue.Queue[tuple[CameraFrame, VisionFix | NoFix]] = queue.Queue()
@@ -178,6 +183,8 @@ class Link:
         self.reset_counter = 0
         self._source_set, self._set_wanted, self._set_tries, self._set_next_s = 1, 1, 0, math.inf
         self._no_origin_said = self._waiting_said = False
+        if self.calibration is not None:
+            self.calibration.reset()
 
     def boot_now(self) -> float | None:
         """The autopilot's boot time now (s), ``None`` before its first boot-timed message."""
@@ -205,10 +212,14 @@ class Link:
         if self.frames is not None and self.localizer is not None and self._worker is None:
             self._worker = threading.Thread(target=self._work, name="fbnav-frames", daemon=True)
             self._worker.start()
+        if self.calibration is not None:
+            self.calibration.start()
 
     def close(self) -> None:
-        """Stop the worker, close an open output (no-fix / quality -1) and the recorder."""
+        """Stop the workers, close an open output (no-fix / quality -1) and the recorder."""
         self._stop.set()
+        if self.calibration is not None:
+            self.calibration.close()
         if self._worker is not None:
             self._worker.join(timeout=5.0)
             self._worker = None
@@ -225,6 +236,8 @@ class Link:
             self._handle(msg, local)
         self._drain_frames()
         t = self.boot.now(local)
+        if self.calibration is not None and t is not None:
+            self._calibration_step(t)
         streaming = self._sending or self.profile == "ardupilot-extnav"
         if t is not None and (t >= self._next_decision_s or self._gps_changed
                               or (streaming and t >= self._next_send_s)):
@@ -280,6 +293,8 @@ class Link:
                 self._source_set, self._set_next_s = self._set_wanted, math.inf
             if self.recorder is not None:
                 self.recorder.sample(item, gps_used=not self.spoof.flagged)
+            if self.calibration is not None and isinstance(item, AttitudeSample | AirDataSample | GpsSample):
+                self.calibration.sample(item, self._gps_trusted(item.t_s))
 
     def _input_gap(self, t_s: float) -> None:
         """After a gap in the navigator's inputs it dead-reckoned on held inputs: trust nothing
@@ -337,27 +352,38 @@ class Link:
             frame = self.frames.next_frame(self._stop)
             if frame is None:
                 continue
-            self._last_frame_boot_s = frame.t_s
-            self.counts.frames += 1
-            att = self.latest_att
-            if att is None or frame.t_s - att.t_s > MAX_PROPAGATION_S:
-                self.counts.frames_without_attitude += 1  # the autopilot is silent: no pose prior
-                continue
-            with self._lock:
-                try:
-                    prior = self.nav.search_prior(frame.t_s) if self.nav.initialised else None
-                    if prior is not None:
-                        prior = prior_covering_shadow(prior, self.nav.solution, self.nav.shadow_solution)
-                except FbnavError:
-                    prior = None
-            if prior is None:
-                continue
+            if self._frame_shift_s > 0.0:  # a calibrated offset moved it ahead: wait for telemetry
+                wait_for_telemetry(lambda: self.latest_att, frame.t_s + self._frame_shift_s, self._stop)
+            self._frame_in(frame)
+
+    def _frame_in(self, frame: CameraFrame) -> None:
+        """One camera frame (autopilot clock, before the calibrated shift): localise, hand back."""
+        assert self.localizer is not None
+        self._last_frame_boot_s = frame.t_s
+        self.counts.frames += 1
+        if self.calibration is not None:
+            self.calibration.offer_frame(frame)
+        if self._frame_shift_s != 0.0:
+            frame = CameraFrame(frame.t_s + self._frame_shift_s, frame.image, frame.frame_index)
+        att = self.latest_att
+        if att is None or frame.t_s - att.t_s > MAX_PROPAGATION_S:
+            self.counts.frames_without_attitude += 1  # the autopilot is silent: no pose prior
+            return
+        with self._lock:
             try:
-                result = self.localizer.locate(frame, prior)
-            except Exception:  # noqa: BLE001 - a crashing localiser must not stop the link
-                self.counts.localizer_errors += 1
-                continue
-            self._results.put((frame, result))
+                prior = self.nav.search_prior(frame.t_s) if self.nav.initialised else None
+                if prior is not None:
+                    prior = prior_covering_shadow(prior, self.nav.solution, self.nav.shadow_solution)
+            except FbnavError:
+                prior = None
+        if prior is None:
+            return
+        try:
+            result = self.localizer.locate(frame, prior)
+        except Exception:  # noqa: BLE001 - a crashing localiser must not stop the link
+            self.counts.localizer_errors += 1
+            return
+        self._results.put((frame, result))
 
     def _drain_frames(self) -> None:
         while True:
@@ -512,6 +538,17 @@ class Link:
             text = "camera silent" if silent else "camera back"
             self._announce(LinkEvent(t, "camera_silent" if silent else "camera_back", status_text(text),
                                      Severity.WARNING if silent else Severity.INFO))
+
+    def _calibration_step(self, t: float) -> None:
+        """Announce / record the calibration's news; switch to the calibrated camera when ready."""
+        update = self.calibration.poll(t, self._gps_trusted(t))
+        if update.ready is not None:
+            self.localizer, self._frame_shift_s = update.ready.localizer, update.ready.frame_shift_s
+        for record in update.records:
+            if self.recorder is not None:
+                write_calibration_record(self.recorder.rec, record)
+        for event in update.events:
+            self._announce(event)
 
     def _announce(self, event: LinkEvent) -> None:
         self.counts.events.append(event)

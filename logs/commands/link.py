@@ -2,10 +2,13 @@
 
 ``fbnav link --autopilot URL --map MAP --camera CAMERA.toml --video SOURCE
 [--profile ardupilot-gps|ardupilot-extnav|px4] [--gate-m EPH] [--rate HZ] [--record RUN.mcap]
-[--time-scale X] [--config FILE]``. ``URL`` is ``udpin:HOST:PORT``, ``udpout:HOST:PORT``,
+[--time-scale X] [--calibrate-online [--calibration-rate HZ]] [--config FILE]``. ``URL`` is
+``udpin:HOST:PORT``, ``udpout:HOST:PORT``,
 ``tcp:HOST:PORT`` or ``serial:DEVICE[:BAUD]``; ``SOURCE`` a camera device index, a video file
 (with ``--frame-times``) or a frame folder (with ``frames.csv``). Runs until Ctrl-C (or
 ``--duration``), printing every announcement; see docs/autopilot.md for the autopilot side.
+``--calibrate-online`` calibrates the camera mount and clock offset while GPS is healthy and
+switches to the calibrated camera once it is ready (logs/link_calibration.py, docs/calibration.md).
 """
 
 from __future__ import annotations
@@ -49,6 +52,10 @@ def add_parser(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None
     p.add_argument("--compid", type=int, help="autopilot component id")
     p.add_argument("--signing-key-file", help="file with a 32-byte MAVLink2 signing key (64 hex digits)")
     p.add_argument("--duration", type=float, help="stop after this many seconds (autopilot time scale)")
+    p.add_argument("--calibrate-online", action="store_true",
+                   help="calibrate mount and clock offset while GPS is healthy; use it once ready")
+    p.add_argument("--calibration-rate", type=float, default=1.0,
+                   help="most camera frames per second given to the online calibration (1 Hz)")
     p.add_argument("--config", help="run configuration TOML")
     p.set_defaults(func=run)
 
@@ -100,9 +107,15 @@ def run(args: argparse.Namespace) -> int:
         from logs.mcap_io import fbnav_recorder
 
         recorder = fbnav_recorder(args.record)
+    calibration = None
+    if args.calibrate_online:
+        from logs.link_calibration import online_calibration
+
+        calibration = online_calibration(config, geo_map, camera, rate_hz=args.calibration_rate,
+                                         applied_offset_s=0.0 if args.video.isdigit() else args.video_offset)
     link = Link(config, connection, geo_map.ltp, geo_map.ground_elevation_amsl_m, localizer=localizer,
                 clock=clock, sysid=args.sysid, compid=args.compid, recorder=recorder,
-                on_event=_print_event)
+                calibration=calibration, on_event=_print_event)
     link.frames = _frames(args, link.boot_now, clock.scale,
                           (camera.width, camera.height), config.replay.frame_rate_hz)
     print(f"fbnav link: {config.link.profile} on {args.autopilot}, gate {config.link.gate_m:g} m, "
