@@ -356,6 +356,7 @@ def procedural_image(seed: int = 0, width_px: int = 4800, height_px: int = 4800,
     img = np.zeros((H, W, 3), np.uint8)
     parcels = _parcels(rng, W, H, s)
     kinds = _fields(rng, img, parcels, s, lo, mid)
+    del lo, mid  # two float32 full-size noise fields: free them before the next stages (peak RSS)
     forest = np.zeros((H, W), np.uint8)  # where trees grow
     for poly, kind in zip(parcels, kinds, strict=True):
         if kind == "forest":
