@@ -23,9 +23,9 @@ class LocalizerPrior:
     map's NED frame. Attitude is the AHRS attitude at the frame's capture time, with the yaw already
     corrected by the filter's heading-bias estimate (radians, aerospace ZYX). ``height_agl_m`` is the
     camera height above the map's reference ground elevation (the flat ground; with a DEM, heights
-    are still measured from that reference, see docs/terrain.md). The ``sigma_*`` fields are the 1-sigma uncertainties of
-    those inputs, which an honest localiser propagates into its fix covariance. ``relocalise`` asks
-    for a much wider search (the prior is lost).
+    are still measured from that reference, see docs/terrain.md). The ``sigma_*`` fields are the
+    1-sigma uncertainties of those inputs, which an honest localiser propagates into its fix
+    covariance. ``relocalise`` asks for a much wider search (the prior is lost).
     """
 
     t_s: float
