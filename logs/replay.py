@@ -300,6 +300,9 @@ def replay(inputs: ReplayInputs, config: FbnavConfig, out: str | Path, *,
         out_path.parent.mkdir(parents=True, exist_ok=True)
     with ch.fbnav_recorder(out_path, flush_interval_s=flush_interval_s) as rec:
         write_metadata(rec, inputs, config, notes, loc, geo_map, map_spec, ltp, ground_m, camera)
+        utc = log.report.utc_minus_boot_s
+        if utc is not None:  # boot time -> UTC (the log's SYSTEM_TIME / GPS time), for exports
+            rec.add_metadata("time", {"unix_minus_boot_s": repr(float(utc)), "source": "log"})
         run = ReplayRun(rec, config, nav, dr, loc, log_prior, ground_m)
         run.stage_s["log_reading"] = log_read_s
         run.stage_s["setup"] = time.process_time() - cpu_started - log_read_s

@@ -85,6 +85,7 @@ __all__ = ["ATTITUDE", "GLOBAL_POSITION_INT", "GPS_RAW_INT", "STREAMS", "VFR_HUD
            "read_flight_log", "read_tlog"]
 
 _BOOT_TIMED = (ATTITUDE, GLOBAL_POSITION_INT)
+_SYSTEM_TIME = "SYSTEM_TIME"  # boot ms + Unix us: the log's UTC mapping (LogReport.utc_minus_boot_s)
 _MAV_AUTOPILOT_INVALID = 8
 _MAV_TYPE_GCS = 6
 _UNIX_USEC_THRESHOLD = 1e15
@@ -184,7 +185,7 @@ def _scan(path: Path, dialect: str) -> _Scan:
             if mtype == "HEARTBEAT":
                 if msg.autopilot != _MAV_AUTOPILOT_INVALID and msg.type != _MAV_TYPE_GCS:
                     scan.heartbeats[src] += 1
-            elif mtype in STREAMS:
+            elif mtype in STREAMS or mtype == _SYSTEM_TIME:
                 scan.wanted.append(_Raw(seq, src, float(msg._timestamp), msg))
             seq += 1
         scan.corrupt = max(int(conn.mav.total_receive_errors), sum(scan.bad_data.values()))
@@ -289,6 +290,14 @@ def fit_receive_clock(receive_s: Any, boot_s: Any) -> ClockFit | None:
 
 class _SkipError(Exception):
     """A sample that is not usable (sentinel, outside the segment); the message is the reason."""
+
+
+def _utc_minus_boot(system_time: Sequence[_Raw]) -> float | None:
+    """Median of Unix time minus boot time over the kept segment's SYSTEM_TIME messages whose
+    Unix time is set (an autopilot without a GPS time sends 0); ``None`` without any."""
+    d = [r.msg.time_unix_usec * 1e-6 - r.msg.time_boot_ms / 1000.0 for r in system_time
+         if r.msg.time_unix_usec > _UNIX_USEC_THRESHOLD and r.msg.time_boot_ms > 0]
+    return float(np.median(d)) if d else None
 
 
 def _attitude(m: Any) -> AttitudeSample:
@@ -439,6 +448,7 @@ def read_tlog(
         if (s, c) != src:
             others[f"{s}:{c}"] += n
     report = LogReport(
+        utc_minus_boot_s=_utc_minus_boot(by_type[_SYSTEM_TIME]),
         source=str(p), sysid=src[0], compid=src[1],
         message_counts=MappingProxyType(dict(sorted(counts.items()))),
         other_sources=MappingProxyType(dict(sorted(others.items()))),

@@ -16,6 +16,7 @@ import signal
 import subprocess
 import sys
 import time
+from datetime import UTC, datetime
 from pathlib import Path
 from typing import Any
 
@@ -32,6 +33,7 @@ from logs.replay import ReplayInputs, replay
 from logs.sim.scenario import ScenarioSpec
 from logs.sim.simulate import plan_simulation, write_scenario
 from logs.tlog_reader import read_tlog
+from logs.tlog_writer import DEFAULT_BOOT_UNIX_TIME_S as BOOT_UNIX_TIME_S
 from tests.conftest import REPO_ROOT, shared_path
 from vision.maps import GeoMap, load_map
 
@@ -417,3 +419,18 @@ def test_smoother_runs_closed_loop_in_replay(run_a: Path, tmp_path: Path) -> Non
                        s["east_m"] - truth[round(s["t_s"], 1)]["east_m"])
             for s in sol if round(s["t_s"], 1) in truth]
     assert gaps and max(gaps) < 20.0  # EKF and smoother agree to a few metres on 6 s
+
+
+def test_replay_records_the_logs_utc_mapping_and_exports_carry_utc(scenario: Path, run_a: Path,
+                                                                   tmp_path: Path) -> None:
+    from logs.export import read_nav_track
+
+    # the simulated autopilot stamps SYSTEM_TIME with its boot instant's Unix time
+    report = read_tlog(scenario / "telemetry.tlog").report
+    assert report.utc_minus_boot_s == pytest.approx(BOOT_UNIX_TIME_S, abs=1e-3)
+    meta = ch.read_metadata(run_a)["time"]
+    assert float(meta["unix_minus_boot_s"]) == report.utc_minus_boot_s and meta["source"] == "log"
+    track = read_nav_track(run_a)
+    first = track.points[0]
+    expected = datetime.fromtimestamp(BOOT_UNIX_TIME_S + first.t_s, UTC)
+    assert track.utc(first.t_s) == expected.strftime("%Y-%m-%dT%H:%M:%S.%f")[:-3] + "Z"
