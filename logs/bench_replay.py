@@ -249,8 +249,8 @@ def _speed(result: Any) -> dict[str, Any]:
 
 
 def _flatness(samples: list[tuple[float, float]], peak_mb: float) -> dict[str, Any]:
-    if len(samples) < 4:
-        return {"rss_samples": len(samples)}
+    if len(samples) < 4:  # too short a run to judge flatness; the peak is still known
+        return {"rss_samples": len(samples), "peak_rss_mb": peak_mb}
     n = len(samples)
     quarters = [samples[min(n - 1, round(q * (n - 1)))][1] for q in (0.25, 0.5, 0.75, 1.0)]
     t_half, rss_half = samples[n // 2]

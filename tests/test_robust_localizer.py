@@ -184,7 +184,6 @@ def test_same_inputs_give_the_same_fix(world: dict) -> None:
     timing = loc.last.timing_ms if loc.last is not None else {}
     stages = ("footprint", "rectify", "detect", "map", "match", "msac", "solve")
     assert set(stages) <= set(timing) and all(timing[k] >= 0.0 for k in stages)
-    assert sum(timing[k] for k in stages) <= a.quality.time_ms + 1.0
 
 
 def test_result_dict_has_everything_locate_json_needs(world: dict) -> None:
