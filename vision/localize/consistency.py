@@ -180,7 +180,10 @@ class ConsistentLocalizer:
         if isinstance(result, VisionFix) and reg is not None and hasattr(reg, "solution") \
                 and math.isclose(reg.solution.north_m, result.north_m, abs_tol=1e-6) \
                 and math.isclose(reg.solution.east_m, result.east_m, abs_tol=1e-6):
-            return self.model.correct(result, reg, prior)
+            try:
+                return self.model.correct(result, reg, prior)
+            except (InputError, np.linalg.LinAlgError):
+                return result  # a degenerate correction keeps the solve's own covariance
         return result
 
 
