@@ -32,25 +32,13 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
 from fusion.errors import InputError
-from fusion.rotations import rot_x, rot_y, wrap_pi
+from fusion.rotations import wrap_pi
 from vision.camera import CameraModel
-from vision.localize.solve import PoseSolution, inflate
+from vision.localize.solve import _MIN_DEPTH_M, PoseSolution, inflate, project_with_jacobian
 from vision.terrain import Terrain
 
 FloatArray = NDArray[np.float64]
 BoolArray = NDArray[np.bool_]
-
-_MIN_DEPTH_M = 1e-3
-
-
-def _rotations(camera: CameraModel, roll: float, pitch: float) -> tuple[FloatArray, ...]:
-    """``(A, dA/droll, dA/dpitch)`` with ``A = Ry(pitch) Rx(roll) body_R_cam``."""
-    B = camera.body_R_cam
-    cr, sr, cp, sp = math.cos(roll), math.sin(roll), math.cos(pitch), math.sin(pitch)
-    dRx = np.array([[0.0, 0.0, 0.0], [0.0, -sr, -cr], [0.0, cr, -sr]])
-    dRy = np.array([[-sp, 0.0, cp], [0.0, 0.0, 0.0], [-cp, 0.0, -sp]])
-    Ry, Rx = rot_y(pitch), rot_x(roll)
-    return Ry @ Rx @ B, Ry @ dRx @ B, dRy @ Rx @ B
 
 
 def project_terrain(
@@ -60,54 +48,10 @@ def project_terrain(
     """Distorted pixels ``(N, 2)``, depths ``(N,)`` and Jacobian ``(N, 2, P)`` of 3-D map points.
 
     ``ground_up_m`` (N,) is each point's height above the reference elevation (m, up positive);
-    otherwise as :func:`vision.localize.solve.project_with_jacobian`.
+    otherwise as :func:`vision.localize.solve.project_with_jacobian`, which does the work.
     """
-    n, e, yaw = (float(v) for v in np.asarray(x, dtype=float))
-    A, dA_roll, dA_pitch = _rotations(camera, float(roll_rad), float(pitch_rad))
-    c, s = math.cos(yaw), math.sin(yaw)
-    Rz = np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
-    C = (Rz @ A).T  # cam_R_nav
-    g = np.asarray(ground_ne_m, dtype=float)
-    d = np.empty((len(g), 3))
-    d[:, 0] = g[:, 0] - n
-    d[:, 1] = g[:, 1] - e
-    d[:, 2] = float(height_agl_m) - np.asarray(ground_up_m, dtype=float)
-    p = d @ C.T
-    z = p[:, 2]
-    iz = 1.0 / np.where(z > _MIN_DEPTH_M, z, _MIN_DEPTH_M)
-    xn, yn = p[:, 0] * iz, p[:, 1] * iz
-    P = (6 if full else 3) if jacobian else 0
-    dxn = dyn = np.empty((len(g), 0))
-    if P:
-        dRz = np.array([[-s, -c, 0.0], [c, -s, 0.0], [0.0, 0.0, 0.0]])
-        dp = np.empty((len(g), 3, P))
-        dp[:, :, 0] = -C[:, 0]
-        dp[:, :, 1] = -C[:, 1]
-        dp[:, :, 2] = d @ (dRz @ A)
-        if full:
-            dp[:, :, 3] = d @ (Rz @ dA_roll)
-            dp[:, :, 4] = d @ (Rz @ dA_pitch)
-            dp[:, :, 5] = C[:, 2]
-        dxn = (dp[:, 0, :] - xn[:, None] * dp[:, 2, :]) * iz[:, None]
-        dyn = (dp[:, 1, :] - yn[:, None] * dp[:, 2, :]) * iz[:, None]
-    if not camera.has_distortion:
-        uv = np.stack([camera.fx * xn + camera.cx, camera.fy * yn + camera.cy], axis=1)
-        return uv, z, np.stack([camera.fx * dxn, camera.fy * dyn], axis=1)
-    k1, k2, k3, p1, p2 = camera.k1, camera.k2, camera.k3, camera.p1, camera.p2
-    r2 = xn * xn + yn * yn
-    radial = 1.0 + r2 * (k1 + r2 * (k2 + r2 * k3))
-    xd = xn * radial + 2.0 * p1 * xn * yn + p2 * (r2 + 2.0 * xn * xn)
-    yd = yn * radial + p1 * (r2 + 2.0 * yn * yn) + 2.0 * p2 * xn * yn
-    uv = np.stack([camera.fx * xd + camera.cx, camera.fy * yd + camera.cy], axis=1)
-    if not P:
-        return uv, z, np.stack([dxn, dyn], axis=1)
-    d_radial = k1 + r2 * (2.0 * k2 + 3.0 * r2 * k3)
-    j11 = radial + 2.0 * xn * xn * d_radial + 2.0 * p1 * yn + 6.0 * p2 * xn
-    j22 = radial + 2.0 * yn * yn * d_radial + 6.0 * p1 * yn + 2.0 * p2 * xn
-    j12 = 2.0 * xn * yn * d_radial + 2.0 * p1 * xn + 2.0 * p2 * yn
-    du = camera.fx * (j11[:, None] * dxn + j12[:, None] * dyn)
-    dv = camera.fy * (j12[:, None] * dxn + j22[:, None] * dyn)
-    return uv, z, np.stack([du, dv], axis=1)
+    return project_with_jacobian(camera, x, roll_rad, pitch_rad, height_agl_m, ground_ne_m, full,
+                                 jacobian, ground_up_m=ground_up_m)
 
 
 def _pixel_cov(pixel_cov: ArrayLike | float, n: int) -> FloatArray:

@@ -115,8 +115,12 @@ def project_with_jacobian(
     ground_ne_m: FloatArray,
     full: bool = False,
     jacobian: bool = True,
+    ground_up_m: ArrayLike | None = None,
 ) -> tuple[FloatArray, FloatArray, FloatArray]:
     """Distorted pixels ``(N, 2)``, depths ``(N,)`` and the Jacobian ``(N, 2, P)``.
+
+    ``ground_up_m`` (N,), optional: each point's height above the map's reference elevation (m, up
+    positive; a DEM's 3-D map points), default 0 (flat ground).
 
     ``x = (north_m, east_m, yaw_rad)`` of the camera; the Jacobian columns are d/d(north, east,
     yaw) (``P = 3``), and with ``full`` also d/d(roll, pitch, height) (``P = 6``); with
@@ -133,7 +137,7 @@ def project_with_jacobian(
     d = np.empty((len(g), 3))
     d[:, 0] = g[:, 0] - n
     d[:, 1] = g[:, 1] - e
-    d[:, 2] = h
+    d[:, 2] = h if ground_up_m is None else h - np.asarray(ground_up_m, dtype=float)
     p = d @ C.T
     z = p[:, 2]
     iz = 1.0 / np.where(z > _MIN_DEPTH_M, z, _MIN_DEPTH_M)
