@@ -68,6 +68,18 @@ MAX_AUTO_GSD_M = 4.0
 """Upper clamp of the automatic crop resolution (m/px)."""
 
 _MAX_GROUND_VIEW_PX = 25_000_000
+
+
+def _ground_view_size(box: tuple[float, float, float, float], gsd_m: float) -> tuple[int, int]:
+    """``(width, height)`` px of a north-up ground view of ``box`` = (n0, n1, e0, e1) m at
+    ``gsd_m``; a one-line InputError beyond :data:`_MAX_GROUND_VIEW_PX`."""
+    n0, n1, e0, e1 = box
+    width = int(math.ceil((e1 - e0) / gsd_m)) + 1
+    height = int(math.ceil((n1 - n0) / gsd_m)) + 1
+    if width * height > _MAX_GROUND_VIEW_PX:
+        raise InputError(f"ground view of {width}x{height} px at {gsd_m} m/px is too large; "
+                         "use a coarser gsd_m")
+    return width, height
 _FOOTPRINT_SAMPLES = 16
 _KERNEL3 = np.ones((3, 3), np.uint8)
 
@@ -348,11 +360,7 @@ def render_ground_view(
         return GroundRaster(np.zeros((1, 1, 3), np.uint8), np.zeros((1, 1), bool), ne[0], ne[1],
                             gsd)
     n0, n1, e0, e1 = box
-    width = int(math.ceil((e1 - e0) / gsd)) + 1
-    height = int(math.ceil((n1 - n0) / gsd)) + 1
-    if width * height > _MAX_GROUND_VIEW_PX:
-        raise InputError(f"ground view of {width}x{height} px at {gsd} m/px is too large; "
-                         "use a coarser gsd_m")
+    width, height = _ground_view_size(box, gsd)
     raster_box = GroundRaster(np.zeros((0, 0, 3), np.uint8), np.zeros((0, 0), bool), n1, e0, gsd)
     image_from_crop = image_from_ground_homography(camera, R, ne, h) @ raster_box.ne_from_pixel_h
     # Raster-grid quantities that are cheap by broadcasting: depth (linear) and the cut disc.

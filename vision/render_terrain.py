@@ -32,11 +32,11 @@ from vision.footprint import border_rays, check_pose, cut_sine, grid_rays, image
 from vision.maps.base import GeoMap, GroundRaster
 from vision.render import (
     _KERNEL3,
-    _MAX_GROUND_VIEW_PX,
     MAX_AUTO_GSD_M,
     RenderedView,
     _camera_grid,
     _check_camera_image,
+    _ground_view_size,
 )
 from vision.terrain import Terrain, intersect_ray_grid
 
@@ -166,11 +166,7 @@ def ground_view_over_terrain(
         return GroundRaster(np.zeros((1, 1, 3), np.uint8), np.zeros((1, 1), bool), ne[0], ne[1],
                             gsd)
     n0, n1, e0, e1 = box
-    width = int(math.ceil((e1 - e0) / gsd)) + 1
-    height = int(math.ceil((n1 - n0) / gsd)) + 1
-    if width * height > _MAX_GROUND_VIEW_PX:
-        raise InputError(f"ground view of {width}x{height} px at {gsd} m/px is too large; "
-                         "use a coarser gsd_m")
+    width, height = _ground_view_size(box, gsd)
     north = (n1 - np.arange(height, dtype=float) * gsd)[:, None] * np.ones((1, width))
     east = (e0 + np.arange(width, dtype=float) * gsd)[None, :] * np.ones((height, 1))
     up = terrain.height_above_reference_m(north, east)
