@@ -411,3 +411,29 @@ def test_match_gated_equals_the_per_bucket_loop() -> None:
     np.testing.assert_array_equal(got.train[order], ref_t)
     np.testing.assert_array_equal(got.distance[order], ref_d)
     assert np.mean(got.train == pick[got.query]) > 0.9  # and they are the right ones
+
+
+def test_match_gated_kernel_breaks_ties_like_opencv_on_sorted_and_unsorted_maps() -> None:
+    """The numba kernel (vision/localize/kernels.py) must pick the same (first) train feature as
+    cv2.batchDistance when descriptors repeat, whether or not the map comes sorted by north (the
+    order features_in_box returns)."""
+    from vision.localize.features import GroundFeatures, match_gated
+
+    rng = np.random.default_rng(5)
+    few = rng.integers(0, 256, (40, 32), dtype=np.uint8)
+    desc = few[rng.integers(0, 40, 500)]  # every descriptor appears ~12 times: many exact ties
+    ne = rng.uniform(-150, 150, (500, 2))
+    q_pick = rng.choice(500, 200, replace=False)
+    q_ne, q_desc = ne[q_pick] + rng.normal(0, 2.0, (200, 2)), desc[q_pick].copy()
+    q_desc[:, 0] ^= np.uint8(1)  # one bit off: the best distance is 1, often tied
+    radius = rng.uniform(5.0, 30.0, 200)
+    by_north = np.argsort(ne[:, 0], kind="stable")
+    for train in (GroundFeatures(ne, np.ones(500), desc),
+                  GroundFeatures(ne[by_north], np.ones(500), desc[by_north])):
+        got = match_gated(q_ne, q_desc, radius, train, cv2.NORM_HAMMING, 1.01, 48.0)
+        ref_q, ref_t, ref_d = _match_gated_reference(q_ne, q_desc, radius, train, 1.01, 48.0)
+        order = np.argsort(got.query)
+        assert len(ref_q) > 20
+        np.testing.assert_array_equal(got.query[order], ref_q)
+        np.testing.assert_array_equal(got.train[order], ref_t)
+        np.testing.assert_array_equal(got.distance[order], ref_d)

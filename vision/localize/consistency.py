@@ -174,6 +174,11 @@ class ConsistentLocalizer:
         self.source = inner if source is None else source
         self.name = inner.name
 
+    @property
+    def last(self) -> object | None:
+        """The wrapped localiser's last registration (stage timings, calibration pairs)."""
+        return getattr(self.source, "last", None)
+
     def locate(self, frame: CameraFrame, prior: LocalizerPrior) -> VisionFix | NoFix:
         result = self.inner.locate(frame, prior)
         reg = getattr(self.source, "last", None)

@@ -32,6 +32,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from fusion.errors import InputError
+from vision.localize.kernels import bucket_knn2_hamming
 from vision.maps.base import GeoMap
 
 FloatArray = NDArray[np.float64]
@@ -250,15 +251,17 @@ class MapFeatureGrid:
 
     def features_in_box(self, north_min_m: float, north_max_m: float, east_min_m: float,
                         east_max_m: float) -> GroundFeatures:
-        """All map features with ground position inside the box (computing missing cells)."""
+        """All map features with ground position inside the box (computing missing cells),
+        ordered by north (stable)."""
         cis, cjs = self.cell_range(north_min_m, north_max_m, east_min_m, east_max_m)
         parts = [self._cell(ci, cj) for cj in cjs for ci in cis]
         parts = [p for p in parts if len(p)]
         if not parts:
             return _empty_ground(self.spec)
         ne = np.concatenate([p.ne_m for p in parts])
-        keep = ((ne[:, 0] >= north_min_m) & (ne[:, 0] <= north_max_m)
-                & (ne[:, 1] >= east_min_m) & (ne[:, 1] <= east_max_m))
+        keep = np.flatnonzero((ne[:, 0] >= north_min_m) & (ne[:, 0] <= north_max_m)
+                              & (ne[:, 1] >= east_min_m) & (ne[:, 1] <= east_max_m))
+        keep = keep[np.argsort(ne[keep, 0], kind="stable")]  # by north: match_gated's order
         return GroundFeatures(ne[keep], np.concatenate([p.scale for p in parts])[keep],
                               np.concatenate([p.descriptors for p in parts])[keep])
 
@@ -338,11 +341,21 @@ def match_gated(query_ne: FloatArray, query_desc: NDArray[np.generic], radius_m:
     r = np.maximum.reduceat(qr, starts)
     n_lo, n_hi = np.minimum.reduceat(qn, starts) - r, np.maximum.reduceat(qn, starts) + r
     e_lo, e_hi = np.minimum.reduceat(qe, starts) - r, np.maximum.reduceat(qe, starts) + r
-    t_order = np.argsort(train.ne_m[:, 0], kind="stable")
-    tn, te = train.ne_m[t_order, 0], train.ne_m[t_order, 1]
-    t_desc = train.descriptors[t_order]
+    tn = train.ne_m[:, 0]
+    if np.all(tn[1:] >= tn[:-1]):  # already by north (features_in_box): no sort, no copy
+        t_order, te, t_desc = np.arange(len(train)), train.ne_m[:, 1], train.descriptors
+    else:
+        t_order = np.argsort(tn, kind="stable")
+        tn, te = tn[t_order], train.ne_m[t_order, 1]
+        t_desc = train.descriptors[t_order]
     i_lo, i_hi = np.searchsorted(tn, n_lo, "left"), np.searchsorted(tn, n_hi, "right")
     q_desc = query_desc[order]
+    if norm == cv2.NORM_HAMMING and q_desc.dtype == np.uint8 and q_desc.shape[1] % 8 == 0:
+        d1, d2, best = bucket_knn2_hamming(q_desc, t_desc, te, starts, ends, i_lo, i_hi, e_lo,
+                                           e_hi)
+        ok = (best >= 0) & (d1 < ratio * d2)
+        qi = np.flatnonzero(ok)
+        return Matches(order[qi], t_order[best[qi]], d1[qi].astype(float))
     dtype = cv2.CV_32S if norm == cv2.NORM_HAMMING else cv2.CV_32F
     q_parts, t_parts, d_parts = [], [], []
     for b in range(len(starts)):

@@ -46,6 +46,7 @@ from numpy.typing import ArrayLike, NDArray
 from fusion.errors import InputError
 from fusion.rotations import rot_x, rot_y, wrap_pi
 from vision.camera import CameraModel
+from vision.localize.kernels import project_points
 
 FloatArray = NDArray[np.float64]
 
@@ -133,47 +134,36 @@ def project_with_jacobian(
     c, s = math.cos(yaw), math.sin(yaw)
     Rz = np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
     C = (Rz @ A).T  # cam_R_nav
-    g = np.asarray(ground_ne_m, dtype=float)
-    d = np.empty((len(g), 3))
-    d[:, 0] = g[:, 0] - n
-    d[:, 1] = g[:, 1] - e
-    d[:, 2] = h if ground_up_m is None else h - np.asarray(ground_up_m, dtype=float)
-    p = d @ C.T
-    z = p[:, 2]
-    iz = 1.0 / np.where(z > _MIN_DEPTH_M, z, _MIN_DEPTH_M)
-    xn, yn = p[:, 0] * iz, p[:, 1] * iz
+    g = np.ascontiguousarray(ground_ne_m, dtype=float).reshape(-1, 2)
+    N = len(g)
+    up = np.zeros(N) if ground_up_m is None else np.ascontiguousarray(
+        np.broadcast_to(np.asarray(ground_up_m, dtype=float), (N,)))
     P = (6 if full else 3) if jacobian else 0
-    dxn = dyn = np.empty((len(g), 0))
+    M = np.zeros((4, 3, 3))
+    M[0] = C
     if P:
         dRz = np.array([[-s, -c, 0.0], [c, -s, 0.0], [0.0, 0.0, 0.0]])
-        dp = np.empty((len(g), 3, P))  # d p_cam / d parameter
-        dp[:, :, 0] = -C[:, 0]
-        dp[:, :, 1] = -C[:, 1]
-        dp[:, :, 2] = d @ (dRz @ A)
+        M[1] = dRz @ A
         if full:
-            dp[:, :, 3] = d @ (Rz @ dA_roll)
-            dp[:, :, 4] = d @ (Rz @ dA_pitch)
-            dp[:, :, 5] = C[:, 2]
-        dxn = (dp[:, 0, :] - xn[:, None] * dp[:, 2, :]) * iz[:, None]
-        dyn = (dp[:, 1, :] - yn[:, None] * dp[:, 2, :]) * iz[:, None]
-    if not camera.has_distortion:
-        uv = np.stack([camera.fx * xn + camera.cx, camera.fy * yn + camera.cy], axis=1)
-        return uv, z, np.stack([camera.fx * dxn, camera.fy * dyn], axis=1)
-    k1, k2, k3, p1, p2 = camera.k1, camera.k2, camera.k3, camera.p1, camera.p2
-    r2 = xn * xn + yn * yn
-    radial = 1.0 + r2 * (k1 + r2 * (k2 + r2 * k3))
-    xd = xn * radial + 2.0 * p1 * xn * yn + p2 * (r2 + 2.0 * xn * xn)
-    yd = yn * radial + p1 * (r2 + 2.0 * yn * yn) + 2.0 * p2 * xn * yn
-    uv = np.stack([camera.fx * xd + camera.cx, camera.fy * yd + camera.cy], axis=1)
-    if not P:
-        return uv, z, np.stack([dxn, dyn], axis=1)
-    d_radial = k1 + r2 * (2.0 * k2 + 3.0 * r2 * k3)
-    j11 = radial + 2.0 * xn * xn * d_radial + 2.0 * p1 * yn + 6.0 * p2 * xn
-    j22 = radial + 2.0 * yn * yn * d_radial + 6.0 * p1 * yn + 2.0 * p2 * xn
-    j12 = 2.0 * xn * yn * d_radial + 2.0 * p1 * xn + 2.0 * p2 * yn
-    du = camera.fx * (j11[:, None] * dxn + j12[:, None] * dyn)
-    dv = camera.fy * (j12[:, None] * dxn + j22[:, None] * dyn)
-    return uv, z, np.stack([du, dv], axis=1)
+            M[2], M[3] = Rz @ dA_roll, Rz @ dA_pitch
+    uv, z, J = np.empty((N, 2)), np.empty(N), np.empty((N, 2, P))
+    project_points(M, g, up, n, e, h, _intrinsics(camera), _distortion(camera),
+                   camera.has_distortion, P, _MIN_DEPTH_M, uv, z, J)
+    return uv, z, J
+
+
+@lru_cache(maxsize=16)
+def _intrinsics(camera: CameraModel) -> FloatArray:
+    out = np.array([camera.fx, camera.fy, camera.cx, camera.cy], dtype=float)
+    out.setflags(write=False)
+    return out
+
+
+@lru_cache(maxsize=16)
+def _distortion(camera: CameraModel) -> FloatArray:
+    out = np.array([camera.k1, camera.k2, camera.k3, camera.p1, camera.p2], dtype=float)
+    out.setflags(write=False)
+    return out
 
 
 def _check_inputs(
