@@ -62,7 +62,7 @@ def make_localizer(config: FbnavConfig, geo_map: GeoMap, camera: CameraModel) ->
     localiser in a :class:`~vision.localize.terrain_localizer.TerrainLocalizer`; without a DEM,
     ``vision.slope_check`` wraps it in a :class:`~vision.localize.terrain_localizer.SlopeMonitor`
     (docs/terrain.md). Both need the robust matcher (one-line :class:`InputError` otherwise).
-    ``vision.consistency`` (default on) wraps the flat-ground robust localiser in a
+    ``vision.consistency`` (default on) wraps the result (flat-ground or terrain) in a
     :class:`~vision.localize.consistency.ConsistentLocalizer` (correlated-feature covariance).
     """
     v = config.vision
@@ -82,7 +82,12 @@ def make_localizer(config: FbnavConfig, geo_map: GeoMap, camera: CameraModel) ->
 
         terrain = load_terrain(v.dem, geo_map)
         if not terrain.is_flat:
-            return TerrainLocalizer(robust, terrain, camera)
+            dem_loc = TerrainLocalizer(robust, terrain, camera)
+            if not v.consistency:
+                return dem_loc
+            from vision.localize.consistency import DEFAULT_MODEL, ConsistentLocalizer
+
+            return ConsistentLocalizer(dem_loc, DEFAULT_MODEL, source=dem_loc)
     inner: Localizer = robust
     if v.slope_check:
         from vision.localize.terrain_localizer import SlopeMonitor

@@ -112,6 +112,27 @@ def test_terrain_localizer_removes_the_slope_bias(world) -> None:
     assert np.median([n for _, n in robust]) > 10 * CHI2_2_999, robust
 
 
+def test_terrain_fixes_get_the_correlated_feature_correction(world) -> None:
+    """Over a DEM the correction reads the terrain solve's registration: same position, a
+    covariance never smaller than the solve's and larger where the inliers cluster."""
+    from vision.localize.consistency import DEFAULT_MODEL
+
+    shots, loc, cam = world["shots"], world["loc"], world["camera"]
+    tl = TerrainLocalizer(loc, world["terrain"], cam)
+    corrected = ConsistentLocalizer(tl, DEFAULT_MODEL, source=tl)
+    grew = 0
+    for k, s in enumerate(shots[:4]):
+        prior = _prior(s, np.random.default_rng(100 + k))
+        raw = tl.locate(CameraFrame(0.0, s.slope_image), prior)
+        got = corrected.locate(CameraFrame(0.0, s.slope_image), prior)
+        assert isinstance(raw, VisionFix) and isinstance(got, VisionFix)
+        assert tl.last is not None and tl.last.solution.north_m == pytest.approx(raw.north_m)
+        assert (got.north_m, got.east_m, got.yaw_rad) == (raw.north_m, raw.east_m, raw.yaw_rad)
+        assert np.linalg.eigvalsh(got.covariance - raw.covariance).min() > -1e-12
+        grew += int(np.trace(got.covariance[:2, :2]) > 1.01 * np.trace(raw.covariance[:2, :2]))
+    assert grew >= 1
+
+
 def test_terrain_localizer_no_fix_paths_and_flat_terrain(world) -> None:
     shots, loc, cam = world["shots"], world["loc"], world["camera"]
     tl = TerrainLocalizer(loc, world["terrain"], cam)
@@ -161,8 +182,11 @@ def test_make_localizer_picks_the_class(world) -> None:
     assert isinstance(default, ConsistentLocalizer) and type(default.inner) is RobustLocalizer
     raw = override(base, "vision.consistency", False)
     assert type(make_localizer(raw, geo_map, cam)) is RobustLocalizer
-    dem = make_localizer(override(base, "vision.dem", SLOPE), geo_map, cam)
+    dem = make_localizer(override(raw, "vision.dem", SLOPE), geo_map, cam)
     assert isinstance(dem, TerrainLocalizer) and dem.terrain.max_grade == pytest.approx(0.15)
+    dem_c = make_localizer(override(base, "vision.dem", SLOPE), geo_map, cam)
+    assert isinstance(dem_c, ConsistentLocalizer) and isinstance(dem_c.inner, TerrainLocalizer)
+    assert dem_c.source is dem_c.inner  # the terrain solve's registration, not the flat one
     flat = make_localizer(override(raw, "vision.dem", "builtin:flat"), geo_map, cam)
     assert type(flat) is RobustLocalizer
     mon = make_localizer(override(raw, "vision.slope_check", True), geo_map, cam)
@@ -170,7 +194,7 @@ def test_make_localizer_picks_the_class(world) -> None:
     mon_c = make_localizer(override(base, "vision.slope_check", True), geo_map, cam)
     assert isinstance(mon_c, ConsistentLocalizer) and isinstance(mon_c.inner, SlopeMonitor)
     assert mon_c.source is mon_c.inner.inner  # the registration is read from the robust matcher
-    both = override(override(base, "vision.slope_check", True), "vision.dem", SLOPE)
+    both = override(override(raw, "vision.slope_check", True), "vision.dem", SLOPE)
     assert isinstance(make_localizer(both, geo_map, cam), TerrainLocalizer)
     with pytest.raises(InputError, match="need vision.matcher = robust"):
         make_localizer(override(override(base, "vision.matcher", "paper"), "vision.dem", SLOPE),

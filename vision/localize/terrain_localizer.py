@@ -25,7 +25,9 @@ Frames and units: the map's NED frame in metres, yaw in radians (aerospace ZYX),
 ``height_agl_m`` above the map's **reference elevation** (``GeoMap.ground_elevation_amsl_m``); the
 returned covariance is 3×3 over (north, east, yaw) in m², m·rad, rad². A flat terrain delegates
 to the inner localiser unchanged (identical output). ``last_timing_ms`` holds the stage CPU times
-of the last call (diagnostic only; no state carries between frames).
+of the last call and ``last`` its accepted fix's :class:`TerrainRegistration` (diagnostics and
+the correlated-feature covariance correction, which ``make_localizer`` applies on top as for the
+flat-ground matcher; no state carries between frames).
 
 :class:`SlopeMonitor` — without a DEM: for every accepted fix, re-solves the inliers with
 :func:`vision.localize.solve.solve_pose` and runs :func:`vision.slope_check.slope_check`; when
@@ -121,10 +123,12 @@ class TerrainLocalizer:
         self.inner, self.terrain, self.camera, self.stride_px = inner, terrain, camera, stride_px
         self.name = f"{inner.name}+dem"
         self.last_timing_ms: dict[str, float] = {}
+        self.last: TerrainRegistration | None = None
 
     def locate(self, frame: CameraFrame, prior: LocalizerPrior) -> VisionFix | NoFix:
         """Register ``frame`` around ``prior`` over the terrain (module docstring). Never raises
         for a bad image; raises :class:`InputError` only for a malformed prior (as the inner)."""
+        self.last = None
         if self.terrain.is_flat:
             return self.inner.correspondences(frame, prior).result
         t0 = time.thread_time()
@@ -217,7 +221,20 @@ class TerrainLocalizer:
             if off > allowed:
                 return NoFix(t_s, NoFixReason.INCONSISTENT, f"terrain solution {off:.0f} m from "
                              f"the prior, outside the {allowed:.0f} m search region", quality)
+        self.last = TerrainRegistration(tf.solution, g, tf.inliers)
         return VisionFix(t_s, tf.north_m, tf.east_m, cov, tf.yaw_rad, quality)
+
+
+@dataclasses.dataclass(frozen=True, slots=True, eq=False)
+class TerrainRegistration:
+    """What :class:`TerrainLocalizer` keeps of its last accepted fix (``last``), in the form the
+    correlated-feature correction (:class:`~vision.localize.consistency.ConsistentLocalizer`)
+    reads: the terrain solve's ``solution``, every match's map ``ground_ne_m`` (N, 2, NED m) and
+    which are the final ``inliers``."""
+
+    solution: Any
+    ground_ne_m: np.ndarray
+    inliers: np.ndarray
 
 
 class SlopeMonitor:
