@@ -467,6 +467,9 @@ def add_parser(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None
     p.add_argument("--scenario", default="alfa_turku_perturbed",
                    help="benchmark name or scenario TOML (default alfa_turku_perturbed; its "
                    "appearance is replaced by each --levels value)")
+    p.add_argument("--seed", type=int, default=None,
+                   help="simulation seed instead of the scenario's own (its own, e.g. 101 for "
+                   "ALFA, was used while developing; others are unseen)")
     p.add_argument("--levels", nargs="+", default=list(APPEARANCE_LEVELS),
                    choices=APPEARANCE_LEVELS, help="appearance levels (default all)")
     p.add_argument("--matchers", nargs="+", default=list(MATCHERS), choices=MATCHERS)
@@ -492,11 +495,15 @@ def run(args: argparse.Namespace) -> int:
 
     config = load_config_file(args.config)
     spec = load_spec(args.scenario)
+    if args.seed is not None:
+        spec = dataclasses.replace(spec, seed=args.seed)
     result = paper_experiment(spec, config, args.levels, args.matchers, args.steps,
                               args.duration, args.before, args.prior_sigma,
                               args.max_prior_sigma, progress=lambda line: print(line, flush=True))
     command = " ".join([
-        f"fbnav experiment paper --scenario {args.scenario}", f"--levels {' '.join(args.levels)}",
+        f"fbnav experiment paper --scenario {args.scenario}"
+        + (f" --seed {args.seed}" if args.seed is not None else ""),
+        f"--levels {' '.join(args.levels)}",
         f"--matchers {' '.join(args.matchers)}", f"--steps {' '.join(f'{x:g}' for x in args.steps)}",
         f"--duration {args.duration:g} --before {args.before:g}",
         f"--prior-sigma {args.prior_sigma:g} --max-prior-sigma {args.max_prior_sigma:g}"]
