@@ -35,7 +35,7 @@ class SensorConfig:
     airspeed_sigma_mps: float = _f(0.7, "airspeed sensor noise", "m/s", min=0.0, max=10.0)
     airspeed_scale_sigma: float = _f(0.05, "initial uncertainty of the airspeed scale factor", "", min=0.0, max=0.5)
     height_sigma_m: float = _f(2.0, "height above ground error (baro drift, flat-ground model)", "m", min=0.0, max=100.0)
-    wind_rw_mps_per_sqrt_s: float = _f(0.05, "wind random walk (gusts and slow change)", "m/s/sqrt(s)", min=0.0, max=5.0)
+    wind_rw_mps_per_sqrt_s: float = _f(0.45, "wind random walk (gusts and slow change); default sqrt(2 sigma^2 / tau) of 1 m/s gusts with a 10 s correlation time (docs/fusion.md)", "m/s/sqrt(s)", min=0.0, max=5.0)
 
 
 @dataclass(frozen=True, slots=True)

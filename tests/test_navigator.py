@@ -212,9 +212,11 @@ def fly(
     )
 
 
-MATCHED = {"filter.input_correlation_s": 1.0, "filter.vision_fix_correlation_s": 0.0}
+MATCHED = {"filter.input_correlation_s": 1.0, "filter.vision_fix_correlation_s": 0.0,
+           "sensors.wind_rw_mps_per_sqrt_s": 0.05}
 """The filter settings that match this module's simulated sensors: AHRS yaw noise a Gauss–Markov
-process of τ = 1 s (``racetrack``) and independent fake fixes (``FakeLocalizer``)."""
+process of τ = 1 s (``racetrack``), independent fake fixes (``FakeLocalizer``) and a constant
+wind (a slow wind random walk instead of the default's 1 m/s gusts)."""
 
 
 def matched(cfg: FbnavConfig | None = None) -> FbnavConfig:

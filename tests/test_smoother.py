@@ -38,12 +38,15 @@ from fusion.types import AirDataSample, AttitudeSample, CameraFrame, GpsSample, 
 from tests.test_navigator import ALT_M, GROUND_M, IMAGE, LTP, FakeLocalizer, Flight, fly, racetrack
 
 NOISE = ProcessNoise.from_config(SensorConfig())
+#: the default configuration with the wind random walk of this module's constant-wind flights
+#: (tests.test_navigator.MATCHED; the default's covers 1 m/s gusts)
+CONSTANT_WIND = override(FbnavConfig(), "sensors.wind_rw_mps_per_sqrt_s", 0.05)
 
 
 def make_smoother(
     loc: FakeLocalizer | None = None, cfg: FbnavConfig | None = None, **kw
 ) -> FixedLagSmootherNavigator:
-    return FixedLagSmootherNavigator(cfg or FbnavConfig(), LTP, GROUND_M, loc, **kw)
+    return FixedLagSmootherNavigator(cfg or CONSTANT_WIND, LTP, GROUND_M, loc, **kw)
 
 
 def _within_3_sigma(est: float, truth: float, var: float) -> bool:
@@ -248,7 +251,7 @@ def test_robust_kernel_down_weights_an_outlier_fix() -> None:
     flight = racetrack(seed=6, duration_s=16.6)  # the outlier is frame 16 (t = 16 s), GPS until 8 s
     effects: dict[str, dict[float, float]] = {}
     for kernel, offsets in (("none", (50.0, 100.0)), ("huber", (50.0, 100.0)), ("cauchy", (100.0,))):
-        cfg = override(FbnavConfig(), "smoother.robust_kernel", kernel)
+        cfg = override(CONSTANT_WIND, "smoother.robust_kernel", kernel)
         ends = {}
         for off in (0.0, *offsets):
             loc = FakeLocalizer(flight.truth, seed=6, outliers={16: (off, 0.0)})
@@ -379,7 +382,7 @@ def test_position_nees_and_coverage_on_a_gps_denied_vision_run() -> None:
 
 
 def test_mode_sequence_gps_vision_dead_reckoning_lost_relocalised() -> None:
-    cfg = override(FbnavConfig(), "filter.lost_eph_m", 15.0)
+    cfg = override(CONSTANT_WIND, "filter.lost_eph_m", 15.0)
     flight = racetrack(seed=5, duration_s=130.0)
     loc = FakeLocalizer(flight.truth, seed=5, outages=((50.0, 120.0),))
     nav = make_smoother(loc, cfg)
