@@ -5,7 +5,8 @@ Why numba (``docs/architecture.md``, dependencies): the matcher's descriptor com
 hundreds of thousands of 256-bit Hamming distances per frame. OpenCV 5.1's pip wheel computes them
 at ~14 ns a pair (``cv2.batchDistance`` / ``BFMatcher``, measured on the 2-core VM), numpy's
 ``bitwise_count`` at ~10 ns (memory-bound temporaries); a numba loop over the 64-bit words with
-LLVM's ``ctpop`` (the CPU's ``popcnt``) costs ~2-4 ns and needs no per-bucket Python call. The
+LLVM's ``ctpop`` over word-major candidate blocks (vectorised: AVX-512 ``VPOPCNTQ`` where
+the CPU has it) costs ~1 ns and needs no per-bucket Python call. The
 kernels are compiled on first use and cached on disk (``cache=True``: ``__pycache__`` beside
 this file, or ``NUMBA_CACHE_DIR``), so only the first process on a machine pays the ~2 s compile.
 
@@ -39,28 +40,42 @@ def _popcount64(typingctx, x):  # type: ignore[no-untyped-def]  # noqa: ARG001 (
 def _bucket_knn2(q64, t64, te, starts, ends, i_lo, i_hi, e_lo, e_hi, d1, d2, best):  # type: ignore[no-untyped-def]  # pragma: no cover (compiled)
     n_words = q64.shape[1]
     cand = np.empty(t64.shape[0], np.intp)
+    # a bucket's candidate descriptors word-major (n_words, n_cand): the distance loop over the
+    # candidates is then contiguous and LLVM vectorises it (AVX-512 VPOPCNTQ where the CPU has
+    # it: measured ~1 ns a pair against ~3.7 ns row-major)
+    soa = np.empty((n_words, t64.shape[0]), np.uint64)
+    dist = np.empty(t64.shape[0], np.int32)
     for b in range(starts.shape[0]):
         # candidates of this bucket: train rows i_lo..i_hi (sorted by north) inside its east range
         n_cand = 0
         for j in range(i_lo[b], i_hi[b]):
             if e_lo[b] <= te[j] <= e_hi[b]:
                 cand[n_cand] = j
+                for w in range(n_words):
+                    soa[w, n_cand] = t64[j, w]
                 n_cand += 1
         if n_cand < 2:
             continue
         for i in range(starts[b], ends[b]):
-            b1, b2, bj = _BIG, _BIG, -1
+            dist[:n_cand] = 0
+            for w in range(n_words):
+                a = q64[i, w]
+                row = soa[w]
+                for c in range(n_cand):
+                    dist[c] += np.int32(_popcount64(a ^ row[c]))
+            b1 = _BIG
             for c in range(n_cand):
-                j = cand[c]
-                s = 0
-                for w in range(n_words):
-                    s += _popcount64(q64[i, w] ^ t64[j, w])
-                d = np.int32(s)
-                if d < b1:
-                    b2, b1, bj = b1, d, j
-                elif d < b2:
-                    b2 = d
-            d1[i], d2[i], best[i] = b1, b2, bj
+                b1 = min(b1, dist[c])
+            bc = 0
+            for c in range(n_cand):  # the first candidate at the minimum (OpenCV's choice)
+                if dist[c] == b1:
+                    bc = c
+                    break
+            b2 = _BIG
+            for c in range(n_cand):
+                if c != bc:
+                    b2 = min(b2, dist[c])
+            d1[i], d2[i], best[i] = b1, b2, cand[bc]
 
 
 def bucket_knn2_hamming(q_desc: NDArray[np.uint8], t_desc: NDArray[np.uint8], te: NDArray[np.float64],
