@@ -26,18 +26,18 @@ _BIG = np.int32(1 << 30)
 
 
 @intrinsic
-def _popcount64(typingctx, x):  # type: ignore[no-untyped-def]  # noqa: ARG001 (numba signature)
+def _popcount64(typingctx, x):  # noqa: ARG001 (numba signature)
     """Bits set in a uint64 (LLVM ``ctpop``)."""
     sig = types.uint64(types.uint64)
 
-    def codegen(context, builder, signature, args):  # type: ignore[no-untyped-def]  # noqa: ARG001
+    def codegen(context, builder, signature, args):  # noqa: ARG001
         return builder.ctpop(args[0])
 
     return sig, codegen
 
 
 @njit(cache=True, nogil=True)
-def _bucket_knn2(q64, t64, te, starts, ends, i_lo, i_hi, e_lo, e_hi, d1, d2, best):  # type: ignore[no-untyped-def]  # pragma: no cover (compiled)
+def _bucket_knn2(q64, t64, te, starts, ends, i_lo, i_hi, e_lo, e_hi, d1, d2, best):
     n_words = q64.shape[1]
     cand = np.empty(t64.shape[0], np.intp)
     # a bucket's candidate descriptors word-major (n_words, n_cand): the distance loop over the
@@ -62,7 +62,7 @@ def _bucket_knn2(q64, t64, te, starts, ends, i_lo, i_hi, e_lo, e_hi, d1, d2, bes
                 a = q64[i, w]
                 row = soa[w]
                 for c in range(n_cand):
-                    dist[c] += np.int32(_popcount64(a ^ row[c]))
+                    dist[c] += np.int32(_popcount64(a ^ row[c]))  # type: ignore[call-arg]
             b1 = _BIG
             for c in range(n_cand):
                 b1 = min(b1, dist[c])
@@ -78,7 +78,8 @@ def _bucket_knn2(q64, t64, te, starts, ends, i_lo, i_hi, e_lo, e_hi, d1, d2, bes
             d1[i], d2[i], best[i] = b1, b2, cand[bc]
 
 
-def bucket_knn2_hamming(q_desc: NDArray[np.uint8], t_desc: NDArray[np.uint8], te: NDArray[np.float64],
+def bucket_knn2_hamming(q_desc: NDArray[np.generic], t_desc: NDArray[np.generic],
+                        te: NDArray[np.float64],
                         starts: NDArray[np.intp], ends: NDArray[np.intp], i_lo: NDArray[np.intp],
                         i_hi: NDArray[np.intp], e_lo: NDArray[np.float64], e_hi: NDArray[np.float64],
                         ) -> tuple[NDArray[np.int32], NDArray[np.int32], NDArray[np.intp]]:
@@ -108,7 +109,7 @@ def bucket_knn2_hamming(q_desc: NDArray[np.uint8], t_desc: NDArray[np.uint8], te
 
 
 @njit(cache=True, nogil=True)
-def project_points(M, g, up, n, e, h, intr, dist, has_dist, n_par, min_depth, uv, z, J):  # type: ignore[no-untyped-def]  # pragma: no cover (compiled)
+def project_points(M, g, up, n, e, h, intr, dist, has_dist, n_par, min_depth, uv, z, J):
     """Pinhole (+ Brown-Conrady) projection of ground points with d/d(parameters).
 
     ``M`` (4, 3, 3): ``cam_R_nav``, then the matrices ``M[k]`` with ``d p_cam / d parameter =
