@@ -147,8 +147,9 @@ def predict(ekf: KernelHost, u: ProcessInputs, dt_s: float) -> None:
     n00 = t00 + dt_s * t02 + f04 * t04 + f05 * t05 + (q_along * c * c + q_cross * sn * sn)
     n01 = t01 + dt_s * t03 + f14 * t04 + f15 * t05 + (q_along - q_cross) * c * sn
     n11 = t11 + dt_s * t13 + f14 * t14 + f15 * t15 + (q_along * sn * sn + q_cross * c * c)
-    n22 = p22 + noise.wind_psd * dt_s
-    n33 = p33 + noise.wind_psd * dt_s
+    q_wind = (noise.wind_psd + noise.gust_psd_per_wind2 * (w_n * w_n + w_e * w_e)) * dt_s
+    n22 = p22 + q_wind
+    n33 = p33 + q_wind
     n44 = p44 + noise.heading_bias_psd * dt_s
     n55 = p55 + noise.airspeed_scale_psd * dt_s
     pl = [

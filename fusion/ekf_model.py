@@ -60,7 +60,9 @@ class ProcessNoise:
 
     ``airspeed_psd`` (m/s)²·s and ``yaw_psd`` rad²·s are the input-error densities ``2 σ² τ``;
     ``wind_psd`` (m/s)²/s, ``heading_bias_psd`` rad²/s and ``airspeed_scale_psd`` 1/s are random
-    walk densities of the states.
+    walk densities of the states; ``gust_psd_per_wind2`` (1/s) adds the gusts' density
+    ``2 (I |w|)² / τ_g`` for a mean wind ``|w|`` (turbulence intensity ``I``, gust correlation
+    time ``τ_g``): :meth:`wind_psd_at`.
     """
 
     airspeed_psd: float
@@ -68,6 +70,12 @@ class ProcessNoise:
     wind_psd: float
     heading_bias_psd: float
     airspeed_scale_psd: float
+    gust_psd_per_wind2: float = 0.0
+
+    def wind_psd_at(self, wind_n_mps: float, wind_e_mps: float) -> float:
+        """Wind random-walk density (m/s)²/s at the estimated wind (m/s, NED)."""
+        return self.wind_psd + self.gust_psd_per_wind2 * (wind_n_mps * wind_n_mps
+                                                          + wind_e_mps * wind_e_mps)
 
     @classmethod
     def from_config(cls, sensors: SensorConfig, correlation_s: float = INPUT_CORRELATION_S) -> ProcessNoise:
@@ -79,6 +87,7 @@ class ProcessNoise:
             wind_psd=sensors.wind_rw_mps_per_sqrt_s**2,
             heading_bias_psd=math.radians(sensors.heading_bias_rw_deg_per_min) ** 2 / 60.0,
             airspeed_scale_psd=(sensors.airspeed_scale_sigma / 10.0) ** 2 / 60.0,
+            gust_psd_per_wind2=2.0 * sensors.turbulence_intensity**2 / sensors.gust_correlation_s,
         )
 
 
@@ -132,7 +141,7 @@ def process_noise_matrix(x: FloatArray, u: ProcessInputs, dt_s: float, noise: Pr
     q_cross = noise.yaw_psd * (s_cos * u.tas_mps) ** 2
     Q = np.zeros((STATE_DIM, STATE_DIM))
     Q[:2, :2] = q_along * np.outer(along, along) + q_cross * np.outer(cross, cross)
-    Q[IX_WIND_N, IX_WIND_N] = Q[IX_WIND_E, IX_WIND_E] = noise.wind_psd
+    Q[IX_WIND_N, IX_WIND_N] = Q[IX_WIND_E, IX_WIND_E] = noise.wind_psd_at(x[IX_WIND_N], x[IX_WIND_E])
     Q[IX_BIAS, IX_BIAS] = noise.heading_bias_psd
     Q[IX_SCALE, IX_SCALE] = noise.airspeed_scale_psd
     return Q * dt_s

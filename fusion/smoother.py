@@ -533,8 +533,8 @@ class FixedLagSmootherNavigator:
         inc = self._inputs.increment(prev.t_s, t_s)
         k0, k1 = keyframe_key(prev.index), keyframe_key(prev.index + 1)
         graph, values = gtsam.NonlinearFactorGraph(), gtsam.Values()
-        graph.add(process_factor(k0, k1, inc, self._noise))
         x = self._estimate.atVector(k0)
+        graph.add(process_factor(k0, k1, inc, self._noise, (float(x[2]), float(x[3]))))
         values.insert(k1, x - process_error(x, x, inc)[0])  # x dead-reckoned over the interval
         self._keyframes.append(_Keyframe(prev.index + 1, t_s, inc))
         self._times.append(t_s)

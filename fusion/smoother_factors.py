@@ -379,24 +379,29 @@ def _custom(
     return gtsam.CustomFactor(noise, list(keys), error)
 
 
-def process_covariance(inc: DeadReckoningIncrement, noise: ProcessNoise) -> FloatArray:
-    """6×6 noise of the process factor over ``inc`` (module docstring), floors applied."""
+def process_covariance(inc: DeadReckoningIncrement, noise: ProcessNoise,
+                       wind_ne_mps: tuple[float, float] = (0.0, 0.0)) -> FloatArray:
+    """6×6 noise of the process factor over ``inc`` (module docstring), floors applied; the wind
+    random walk at the interval's starting wind estimate ``wind_ne_mps`` (m/s, NED)."""
     T = inc.duration_s
     Q = np.zeros((6, 6))
     Q[:2, :2] = inc.cov_ne_m2 + DR_VARIANCE_FLOOR_M2 * _I2
-    Q[2, 2] = Q[3, 3] = max(noise.wind_psd * T, RANDOM_WALK_FLOOR[0])
+    Q[2, 2] = Q[3, 3] = max(noise.wind_psd_at(*wind_ne_mps) * T, RANDOM_WALK_FLOOR[0])
     Q[4, 4] = max(noise.heading_bias_psd * T, RANDOM_WALK_FLOOR[1])
     Q[5, 5] = max(noise.airspeed_scale_psd * T, RANDOM_WALK_FLOOR[2])
     return Q
 
 
-def process_factor(k0: int, k1: int, inc: DeadReckoningIncrement, noise: ProcessNoise) -> gtsam.CustomFactor:
-    """Between factor of one keyframe interval (dead reckoning plus random walks)."""
+def process_factor(k0: int, k1: int, inc: DeadReckoningIncrement, noise: ProcessNoise,
+                   wind_ne_mps: tuple[float, float] = (0.0, 0.0)) -> gtsam.CustomFactor:
+    """Between factor of one keyframe interval (dead reckoning plus random walks; the wind's at
+    the starting estimate ``wind_ne_mps``)."""
 
     def fn(v: gtsam.Values) -> tuple[FloatArray, list[FloatArray]]:
         return process_error(v.atVector(k0), v.atVector(k1), inc)
 
-    return _custom(gtsam.noiseModel.Gaussian.Covariance(process_covariance(inc, noise)), (k0, k1), fn)
+    return _custom(gtsam.noiseModel.Gaussian.Covariance(process_covariance(inc, noise, wind_ne_mps)),
+                   (k0, k1), fn)
 
 
 def absolute_fix_factor(

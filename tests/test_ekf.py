@@ -314,3 +314,27 @@ def test_rejection_monitor_restarts_on_disagreeing_measurements() -> None:
 def test_config_gate_is_the_default_of_5_sigma() -> None:
     assert FbnavConfig().filter.gate_sigma == 5.0
     assert STATE_DIM == 6
+
+
+def test_wind_random_walk_grows_with_the_estimated_wind_as_documented() -> None:
+    """Q's wind block is the slow-change floor plus the gusts of the turbulence-intensity model,
+    ``2 (I |w|)^2 / tau_g`` at the state's wind, in the reference, the production step and the
+    smoother's process factor alike."""
+    from fusion.ekf_model import process_noise_matrix
+    from fusion.smoother_factors import process_covariance
+
+    sensors = SensorConfig(wind_rw_mps_per_sqrt_s=0.05, turbulence_intensity=0.1,
+                           gust_correlation_s=10.0)
+    noise = ProcessNoise.from_config(sensors)
+    expected = 0.05**2 + 2.0 * (0.1 * 10.0) ** 2 / 10.0  # |w| = 10 m/s: 1 m/s gusts
+    assert noise.wind_psd_at(6.0, 8.0) == pytest.approx(expected)
+    assert noise.wind_psd_at(0.0, 0.0) == pytest.approx(0.05**2)
+    x = np.array([0.0, 0.0, 6.0, 8.0, 0.0, 1.0])
+    u = ProcessInputs(tas_mps=20.0, yaw_ahrs_rad=0.3, pitch_rad=0.0)
+    Q = process_noise_matrix(x, u, 0.2, noise)
+    assert Q[2, 2] == pytest.approx(expected * 0.2) and Q[3, 3] == pytest.approx(expected * 0.2)
+    from fusion.smoother_factors import DeadReckoningIncrement
+
+    inc = DeadReckoningIncrement(2.0, np.zeros(2), np.zeros((2, 2)))
+    assert process_covariance(inc, noise, (6.0, 8.0))[2, 2] == pytest.approx(expected * 2.0)
+    assert process_covariance(inc, noise)[2, 2] == pytest.approx(0.05**2 * 2.0)

@@ -213,10 +213,10 @@ def fly(
 
 
 MATCHED = {"filter.input_correlation_s": 1.0, "filter.vision_fix_correlation_s": 0.0,
-           "sensors.wind_rw_mps_per_sqrt_s": 0.05}
+           "sensors.turbulence_intensity": 0.0}
 """The filter settings that match this module's simulated sensors: AHRS yaw noise a Gauss–Markov
 process of τ = 1 s (``racetrack``), independent fake fixes (``FakeLocalizer``) and a constant
-wind (a slow wind random walk instead of the default's 1 m/s gusts)."""
+wind (no gusts: only the slow wind random walk)."""
 
 
 def matched(cfg: FbnavConfig | None = None) -> FbnavConfig:

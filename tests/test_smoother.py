@@ -38,9 +38,9 @@ from fusion.types import AirDataSample, AttitudeSample, CameraFrame, GpsSample, 
 from tests.test_navigator import ALT_M, GROUND_M, IMAGE, LTP, FakeLocalizer, Flight, fly, racetrack
 
 NOISE = ProcessNoise.from_config(SensorConfig())
-#: the default configuration with the wind random walk of this module's constant-wind flights
-#: (tests.test_navigator.MATCHED; the default's covers 1 m/s gusts)
-CONSTANT_WIND = override(FbnavConfig(), "sensors.wind_rw_mps_per_sqrt_s", 0.05)
+#: the default configuration without gust noise: this module's flights have a constant wind
+#: (tests.test_navigator.MATCHED)
+CONSTANT_WIND = override(FbnavConfig(), "sensors.turbulence_intensity", 0.0)
 
 
 def make_smoother(
