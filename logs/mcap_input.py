@@ -85,9 +85,21 @@ def read_recorded_log(path: str | Path) -> TelemetryLog:
                        streams={k: stream_stats(v) for k, v in streams.items() if v},
                        skip_reasons=dict(skips), warnings=tuple(notes),
                        stream_sources={_SAMPLES[t][0]: t for t in _SAMPLES},
-                       gps_time_source="recorded t_s (boot time)")
+                       gps_time_source="recorded t_s (boot time)",
+                       utc_minus_boot_s=_recorded_utc(p))
     return TelemetryLog(streams["ATTITUDE"], streams["VFR_HUD"], streams["GPS_RAW_INT"], (),
                         report)
+
+
+def _recorded_utc(path: Path) -> float | None:
+    """The recording's ``time`` metadata (UTC minus boot time, s), carried into a re-replay so
+    its exports keep UTC; None when absent or unreadable."""
+    raw = ch.read_metadata(path).get("time", {}).get("unix_minus_boot_s")
+    try:
+        value = float(raw) if raw is not None else None
+    except (TypeError, ValueError):
+        return None
+    return value if value is not None and math.isfinite(value) else None
 
 
 @dataclass(frozen=True, slots=True)

@@ -370,6 +370,7 @@ def test_a_recording_replays_again_to_the_same_messages(run_a: Path, tmp_path: P
     a, b = deterministic_messages(run_a), deterministic_messages(run_b)
     assert len(a) > 500 and a == b  # frames are passed through, not re-encoded
     assert ch.read_metadata(run_b)["inputs"]["telemetry"] == str(run_a)
+    assert ch.read_metadata(run_b)["time"] == meta["time"]  # the UTC mapping is carried over
     with pytest.raises(InputError, match="brings its own frames"):
         run_command("replay", [str(run_a), "--out", str(tmp_path / "c.mcap"), "--video", "x.mp4"])
     with pytest.raises(InputError, match="must differ"):
