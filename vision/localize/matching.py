@@ -11,6 +11,10 @@ ground coordinates), so a camera feature ``k`` can only match map features withi
   (:func:`~vision.localize.features.match_gated`), a 2-point similarity MSAC, then every feature
   guided by the similarity.
 
+Session 3: :func:`~vision.localize.features.match_gated`'s per-bucket loop for ORB runs in
+numba (:mod:`vision.localize.kernels`: same buckets, candidates and tie-breaking, so identical
+matches) at ~1 ns a pair; the distractor sets below are unchanged.
+
 Measured and rejected (session 2, ``fbnav bench vision`` frames, 300 / 1000 camera x ~4000 map
 features, loaded 2-core VM, thread CPU). The matching cost is the descriptor pairs, not Python:
 ``cv2.batchDistance`` (K = 2) costs ~13.5 ns per Hamming pair and ~5 us per call, and the two
