@@ -12,7 +12,8 @@ and the camera's rectified view (rotated: :class:`RectifiedView`) — and on gro
   inside a ground box.
 * :func:`match_gated` — descriptor nearest neighbours with Lowe's ratio test, each query feature
   compared only with map features within its own search radius (the prior's uncertainty), done in
-  spatial buckets with ``cv2.batchDistance`` (no Python objects per match).
+  spatial buckets — for ORB in a numba kernel (:mod:`vision.localize.kernels`, ~1 ns a pair), for
+  SIFT with ``cv2.batchDistance`` (no Python objects per match).
 * :func:`match_annulus` — the same for an unknown rotation about a roughly known centre
   (relocalisation).
 * :func:`rectify_gray` — the camera image onto a ground grid at the prior pose.
