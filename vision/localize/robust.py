@@ -66,7 +66,8 @@ it), ORB ~6.7, map query ~0.6, matching ~7.8 (``cv2.batchDistance`` pairs at ~13
 (:mod:`vision.localize.kernels`, identical results): the gated Hamming neighbours (~1 ns a pair,
 vectorised, against ~14 ns in ``cv2.batchDistance``) and the solve's projection + Jacobian;
 on the loaded VM (load ~5) matching 6.6 -> 2.5 ms, solve 4.3 -> 3.4 ms, total CPU median ~19 ms
-(ORB detection ~6.8 ms is now the largest stage). The 10 ms target is still not met. Fewer camera features (700) or a higher FAST
+(ORB detection ~6.8 ms is now the largest stage). The 10 ms target is still not met.
+Fewer camera features (700) or a higher FAST
 threshold (10, camera only or camera and map) cut ~1-2 ms but lose fix rate on the Turku ALFA
 replay (0.94 -> 0.92).
 
