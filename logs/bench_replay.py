@@ -11,7 +11,9 @@ machine), and the CPU time per stage (:data:`logs.replay.STAGES`, ``process_time
 the CPU time of the whole call):
 
 - ``log_reading`` — reading the telemetry log into samples;
-- ``setup`` — loading the map, building the localiser, opening the video and the MCAP;
+- ``setup`` — loading the map, building the localiser, opening the video and the MCAP (the map
+  load alone is also reported as ``map_load_cpu_s``: for the built-in procedural map it is the
+  ~1.7 s generation of a synthetic image, which a flight loading a map file does not pay);
 - ``video_decode`` — decoding the selected frames (and grabbing the skipped ones);
 - ``frame_recording`` — the JPEG encode of each frame, the decode the localiser sees, the write;
 - ``navigator`` — EKF (or smoother) and dead-reckoning twin updates, without the localiser;
@@ -21,9 +23,10 @@ the CPU time of the whole call):
 
 Memory. Peak RSS is what matters for an hour-long flight, so it is measured on a **one-hour**
 version of the same pattern scenario (``duration_s = 3600``, same map, same 5 Hz frames). Its
-telemetry is simulated in full (cheap), but its 18 000 frames come from the fast reference
-renderer (:func:`vision.render.render_reference_view`, a homography warp of the map, ~100× cheaper
-than the simulator's independent ray caster, which would take hours for an hour of frames). The
+telemetry is simulated in full (cheap), but its 18 000 frames come from the cheap direct renderer
+:class:`logs.bench_frames.DirectRenderer` (one homography warp per map tile straight into the
+camera, ~26 ms per frame; the reference renderer's whole-footprint ground crop made it ~95 ms, and
+the simulator's independent ray caster would take hours for an hour of frames). The
 frames are real 640×480 images at the true poses, so the localiser finds fixes and the whole
 pipeline runs as usual; only their appearance is the map's own (memory, not accuracy, is measured
 here). The folder is built once and cached, then replayed like the short one in a child process
@@ -114,10 +117,10 @@ def cached_long_scenario(spec: ScenarioSpec, cache_dir: str | Path | None = None
     from tqdm import tqdm
 
     from fusion.rotations import nav_R_body_from_euler
+    from logs.bench_frames import DirectRenderer
     from logs.sim.simulate import plan_simulation, write_scenario
-    from vision.render import render_reference_view
 
-    text = json.dumps({**spec.to_dict(), "camera_frames": "render_reference_view"},
+    text = json.dumps({**spec.to_dict(), "camera_frames": "bench_frames.DirectRenderer"},
                       sort_keys=True, default=str)
     key = hashlib.sha256(text.encode()).hexdigest()[:16]
     folder = cache_root(cache_dir) / f"{spec.name}-{key}"
@@ -133,17 +136,17 @@ def cached_long_scenario(spec: ScenarioSpec, cache_dir: str | Path | None = None
     if not writer.isOpened():
         raise InputError(f"{tmp}: OpenCV cannot write mp4v video here")
     rows = []
+    render = DirectRenderer(plan.geo_map, cam)
+    times = np.asarray(plan.frame_t_s, dtype=float)
+    s = plan.trajectory.at(times)  # every frame's true state at once
     try:
-        for k, t in enumerate(tqdm(plan.frame_t_s, desc="rendering frames (fast)", unit="frame",
-                                   disable=not progress)):
-            s = plan.trajectory.at(np.array([float(t)]))
-            R = nav_R_body_from_euler(float(s.roll_rad[0]), float(s.pitch_rad[0]),
-                                      float(s.yaw_rad[0]))
-            view = render_reference_view(plan.geo_map, cam, R, (float(s.north_m[0]),
-                                                                float(s.east_m[0])),
-                                         max(float(s.height_agl_m[0]), 1.0))
-            writer.write(np.ascontiguousarray(view.image))
-            rows.append((k, float(t) + spec.video_clock_offset_s))
+        for k in tqdm(range(len(times)), desc="rendering frames (fast)", unit="frame",
+                      disable=not progress):
+            R = nav_R_body_from_euler(float(s.roll_rad[k]), float(s.pitch_rad[k]),
+                                      float(s.yaw_rad[k]))
+            writer.write(render(R, (float(s.north_m[k]), float(s.east_m[k])),
+                                max(float(s.height_agl_m[k]), 1.0)))
+            rows.append((k, float(times[k]) + spec.video_clock_offset_s))
     finally:
         writer.release()
     with (tmp / "frames.csv").open("w", newline="") as fh:
@@ -174,10 +177,21 @@ def _child(folder: str, map_spec: str, config: FbnavConfig, out: str, conn: Any)
 
     cv2.setNumThreads(1)
     from logs.replay import ReplayInputs, replay
+    from vision.maps import load_map
 
     try:
-        result = replay(ReplayInputs.scenario(folder, map_spec), config, out)
-        conn.send(("ok", result))
+        # The map is loaded here, not inside replay(), only to time it apart (``map_load_cpu_s``:
+        # generating the built-in procedural map is most of ``setup``); it is added back to the
+        # setup stage, the wall and CPU times, so the speeds still cover the whole pipeline.
+        started, cpu_started = time.perf_counter(), time.process_time()
+        geo_map = load_map(map_spec)
+        map_cpu, map_wall = time.process_time() - cpu_started, time.perf_counter() - started
+        result = replay(ReplayInputs.scenario(folder, map_spec), config, out, geo_map=geo_map)
+        stage = {**result.stage_s, "setup": result.stage_s["setup"] + map_cpu}
+        wall = result.wall_s + map_wall
+        result = dataclasses.replace(result, wall_s=wall, cpu_s=result.cpu_s + map_cpu,
+                                     stage_s=stage, speed_x_realtime=result.duration_s / wall)
+        conn.send(("ok", (result, map_cpu)))
     except Exception as exc:  # noqa: BLE001 - reported by the parent as one line
         import traceback
 
@@ -188,8 +202,9 @@ def _child(folder: str, map_spec: str, config: FbnavConfig, out: str, conn: Any)
 
 
 def replay_isolated(folder: Path, map_spec: str, config: FbnavConfig, out: Path
-                    ) -> tuple[Any, list[tuple[float, float]]]:
-    """Replay ``folder`` in a fresh child process; (ReplayResult, [(wall_s, rss_mb)] samples)."""
+                    ) -> tuple[Any, list[tuple[float, float]], float]:
+    """Replay ``folder`` in a fresh child process: (ReplayResult with the map load included,
+    [(wall_s, rss_mb)] samples, CPU seconds of the map load)."""
     import psutil
 
     ctx = multiprocessing.get_context("spawn")
@@ -226,7 +241,8 @@ def replay_isolated(folder: Path, map_spec: str, config: FbnavConfig, out: Path
                          f"(exit code {proc.exitcode})")
     if message[0] != "ok":
         raise InputError(f"bench replay: replay of {folder} failed: {message[1]}")
-    return message[1], samples
+    result, map_cpu = message[1]
+    return result, samples, map_cpu
 
 
 def _speed(result: Any) -> dict[str, Any]:
@@ -270,11 +286,12 @@ def bench_replay(scenario: str | Path = DEFAULT_SCENARIO, *, memory: bool = True
     out_dir = Path(tempfile.mkdtemp(prefix="fbnav-bench-replay-"))
     try:
         folder = cached_scenario(spec, cache_dir, progress)
-        result, samples = replay_isolated(folder, spec.map, config, out_dir / "run.mcap")
+        result, samples, map_cpu = replay_isolated(folder, spec.map, config, out_dir / "run.mcap")
         report: dict[str, Any] = {
             "scenario": spec.name, "map": spec.map, "frame_rate_hz": spec.frame_rate_hz,
             "navigator": "smoother" if smoother else "ekf", "cache": str(folder),
-            **_speed(result), "target_speed_x_realtime": TARGET_SPEED_X,
+            **_speed(result), "map_load_cpu_s": map_cpu,
+            "target_speed_x_realtime": TARGET_SPEED_X,
             "speed_target_met": result.speed_x_realtime >= TARGET_SPEED_X,
             "cpu_count": os.cpu_count(), "load_average_1min": os.getloadavg()[0],
             "opencv_threads": 1, "cores": 1,
@@ -283,7 +300,7 @@ def bench_replay(scenario: str | Path = DEFAULT_SCENARIO, *, memory: bool = True
             long = long_spec(spec, memory_duration_s)
             long_folder = cached_long_scenario(long, cache_dir, progress)
             (out_dir / "run.mcap").unlink(missing_ok=True)
-            long_result, long_samples = replay_isolated(long_folder, long.map, config,
+            long_result, long_samples, _ = replay_isolated(long_folder, long.map, config,
                                                         out_dir / "long.mcap")
             report["memory"] = {
                 "scenario": long.name, "duration_s": long_result.duration_s,

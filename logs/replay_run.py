@@ -217,7 +217,7 @@ class ReplayRun:
             prior.sigma_height_m ** 2), fix.t_s, arrival_s)
         record = {"t_s": fix.t_s, "frame_index": index, "arrival_t_s": arrival_s,
                   "north_m": fix.north_m, "east_m": fix.east_m, "yaw_rad": fix.yaw_rad,
-                  "covariance": fix.covariance.ravel(), "eph_m": fix.eph_m,
+                  "covariance": np.asarray(fix.covariance).ravel().tolist(), "eph_m": fix.eph_m,
                   "fused": None if vision is None else vision.fused,
                   "rejected": None if vision is None else vision.rejected,
                   "test_ratio": None if vision is None else vision.test_ratio, "loop": self.loop,

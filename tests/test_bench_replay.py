@@ -59,6 +59,7 @@ def test_bench_report_has_speed_stages_and_a_memory_run(tiny: Path, cache: Path)
     assert all(v >= 0.0 for v in report["stage_s"].values())
     assert sum(report["stage_s"].values()) == pytest.approx(report["cpu_s"], rel=1e-6)
     assert report["stage_s"]["localiser"] > 0.0 and report["stage_s"]["video_decode"] > 0.0
+    assert 0.0 < report["map_load_cpu_s"] < report["stage_s"]["setup"]  # part of the setup
     assert report["speed_x_realtime"] == pytest.approx(report["duration_s"] / report["wall_s"])
     assert math.isfinite(report["cpu_speed_x_realtime"]) and report["cores"] == 1
     assert report["peak_rss_mb"] > 50.0  # numpy + OpenCV + gtsam are loaded in the child

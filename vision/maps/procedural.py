@@ -18,13 +18,16 @@ south-south-west (azimuth 210 deg), so shadows fall to the north-north-east.
 
 Everything random comes from ``numpy.random.default_rng(seed)``; the same seed and size give the
 identical array. Drawing is vectorised numpy plus OpenCV primitives: about 1.5 s of CPU (one core)
-for the default 4800 x 4800 px map.
+for the default 4800 x 4800 px map, with a peak of about 270 MB above the interpreter's own
+memory (the 69 MB image, one full-size float32 noise field, masks; the whole-image passes and the
+fine noise run in strips/crops with bit-identical results).
 """
 
 from __future__ import annotations
 
-import functools
 import math
+import weakref
+import zlib
 
 import cv2
 import numpy as np
@@ -40,6 +43,10 @@ GROUND_ELEVATION_AMSL_M = 25.0
 PLACE = "farmland near Mynämäki, south-west Finland (synthetic texture)"
 SUN_AZIMUTH_DEG = 210.0
 TILE_OVERLAP_M = 2.0
+_STRIP_ROWS = 512  # rows per strip of the whole-image passes (bounds their temporary arrays)
+_NOISE_MARGIN_CELLS = {cv2.INTER_CUBIC: 2, cv2.INTER_LINEAR: 1}
+"""Grid cells resized around a noise crop: the taps the interpolation reaches beyond the crop."""
+_BLUR_MARGIN_ROWS = 8  # context rows around a strip of the final blur (its kernel needs 2)
 
 _SHIFT = 4  # sub-pixel bits for cv2 drawing
 _SHADOW_DIR = np.array([math.sin(math.radians(SUN_AZIMUTH_DEG - 180.0)),   # +x = east
@@ -56,14 +63,51 @@ _KINDS = {
 }
 
 
-def _noise(rng: np.random.Generator, H: int, W: int, cell_px: float) -> np.ndarray:
-    """Smooth value noise (float32, roughly unit spread) with features about ``cell_px`` wide."""
-    cell = max(cell_px, 1.0)
-    gh, gw = int(H / cell) + 4, int(W / cell) + 4
-    grid = rng.standard_normal((gh, gw)).astype(np.float32) * np.float32(1.6)
-    interp = cv2.INTER_CUBIC if cell >= 16 else cv2.INTER_LINEAR  # fine noise: speed over looks
-    big = cv2.resize(grid, (int(gw * cell), int(gh * cell)), interpolation=interp)
-    return big[int(cell):int(cell) + H, int(cell):int(cell) + W]
+class _LazyNoise:
+    """Smooth value noise (float32, roughly unit spread) with features about ``cell_px`` wide,
+    resampled only where it is asked for (peak memory).
+
+    The field is a coarse standard-normal grid (x1.6), drawn at construction, resized by the cell
+    size (cubic from 16 px, else linear) and cut ``cell`` pixels in. :meth:`crop` resizes only
+    the grid cells under the crop, plus a margin of ``_NOISE_MARGIN_CELLS``. With an integer cell
+    size the scale factor and the sub-pixel phases are those of the whole-field resize, so a crop
+    is **bit-identical** to the same slice of the whole field (OpenCV's float32 linear/cubic resize
+    depends only on the taps' neighbourhood; checked by the tests). A non-integer cell size falls
+    back to resizing the whole field once.
+    """
+
+    def __init__(self, rng: np.random.Generator, H: int, W: int, cell_px: float) -> None:
+        cell = max(cell_px, 1.0)
+        self.H, self.W, self.cell = H, W, cell
+        self.gh, self.gw = int(H / cell) + 4, int(W / cell) + 4
+        self.grid = rng.standard_normal((self.gh, self.gw)).astype(np.float32) * np.float32(1.6)
+        self.interp = cv2.INTER_CUBIC if cell >= 16 else cv2.INTER_LINEAR  # fine: speed over looks
+        self._full: np.ndarray | None = None
+
+    def crop(self, y0: int, y1: int, x0: int, x1: int) -> np.ndarray:
+        """Rows ``y0:y1``, columns ``x0:x1`` of the noise field (float32, a fresh array)."""
+        c = self.cell
+        if not float(c).is_integer():
+            if self._full is None:
+                big = cv2.resize(self.grid, (int(self.gw * c), int(self.gh * c)),
+                                 interpolation=self.interp)
+                self._full = big[int(c):int(c) + self.H, int(c):int(c) + self.W]
+            return np.array(self._full[y0:y1, x0:x1])
+        k, m = int(c), _NOISE_MARGIN_CELLS[self.interp]
+        Y0, Y1, X0, X1 = y0 + k, y1 + k, x0 + k, x1 + k  # rows/columns of the full resize
+        g0, g1 = max(Y0 // k - m, 0), min((Y1 - 1) // k + m + 1, self.gh)
+        h0, h1 = max(X0 // k - m, 0), min((X1 - 1) // k + m + 1, self.gw)
+        sub = np.ascontiguousarray(self.grid[g0:g1, h0:h1])
+        big = cv2.resize(sub, ((h1 - h0) * k, (g1 - g0) * k), interpolation=self.interp)
+        return np.array(big[Y0 - g0 * k:Y1 - g0 * k, X0 - h0 * k:X1 - h0 * k])
+
+    def above(self, level: float) -> np.ndarray:
+        """``field > level`` (H×W bool), computed in strips of rows."""
+        out = np.empty((self.H, self.W), bool)
+        for r0 in range(0, self.H, _STRIP_ROWS):
+            r1 = min(r0 + _STRIP_ROWS, self.H)
+            np.greater(self.crop(r0, r1, 0, self.W), np.float32(level), out=out[r0:r1])
+        return out
 
 
 def _clip(poly: FloatArray, p0: FloatArray, n: FloatArray) -> FloatArray:
@@ -137,7 +181,7 @@ def _edge_point(rng: np.random.Generator, W: int, H: int, side: int) -> FloatArr
 
 
 def _fields(rng: np.random.Generator, img: ImageArray, parcels: list[FloatArray], s: float,
-            lo: np.ndarray, mid: np.ndarray) -> list[str]:
+            lo: np.ndarray, mid: _LazyNoise) -> list[str]:
     """Shade each parcel in its bounding box: base colour, stripes, moisture patches, grain."""
     H, W = img.shape[:2]
     kinds = list(_KINDS)
@@ -157,7 +201,7 @@ def _fields(rng: np.random.Generator, img: ImageArray, parcels: list[FloatArray]
         sub = mask[y0:y1, x0:x1]
         sub[:] = 0
         cv2.fillPoly(sub, [_pts(poly - [x0, y0])], 255, cv2.LINE_8, _SHIFT)
-        lo_sub, mid_sub = lo[y0:y1, x0:x1], mid[y0:y1, x0:x1]
+        lo_sub, mid_sub = lo[y0:y1, x0:x1], mid.crop(y0, y1, x0, x1)
         lum = cv2.addWeighted(lo_sub, rng.uniform(0.04, 0.09), mid_sub, grain, 1.0)
         if amp > 0:
             theta = rng.uniform(0.0, math.pi)
@@ -204,9 +248,12 @@ def _trees(rng: np.random.Generator, img: ImageArray, where: np.ndarray, s: floa
     shadow = np.zeros_like(mask)
     shadow[max(dy, 0):H + min(dy, 0), max(dx, 0):W + min(dx, 0)] = \
         mask[max(-dy, 0):H - max(dy, 0), max(-dx, 0):W - max(dx, 0)]
-    shadow &= ~mask
-    img[...] = cv2.copyTo(cv2.convertScaleAbs(img, alpha=0.4), shadow.view(np.uint8), img)
-    img[...] = cv2.copyTo(canopy, mask.view(np.uint8), img)
+    np.greater(shadow, mask, out=shadow)  # shadow & ~mask, without a temporary
+    shadow_u8, mask_u8 = shadow.view(np.uint8), mask.view(np.uint8)
+    for r0 in range(0, H, _STRIP_ROWS):  # in place, strip by strip (no whole-image temporaries)
+        rows = slice(r0, min(r0 + _STRIP_ROWS, H))
+        img[rows] = cv2.copyTo(cv2.convertScaleAbs(img[rows], alpha=0.4), shadow_u8[rows], img[rows])
+        img[rows] = cv2.copyTo(canopy[rows], mask_u8[rows], img[rows])
     for c, r, col in zip(light_c, r_light, light.tolist(), strict=True):
         cv2.circle(img, c, r, col, -1, cv2.LINE_8, _SHIFT)
 
@@ -332,12 +379,25 @@ def _draw_roads(img: ImageArray, block: ImageArray, main: FloatArray, gravel: li
 
 
 def _sensor_look(rng: np.random.Generator, img: ImageArray) -> ImageArray:
-    """Pixel grain (+-5 grey levels, saturating) and a slight optical blur."""
-    grain = rng.integers(0, 11, img.shape[:2], dtype=np.uint8)
-    five = np.full_like(grain, 5)
-    up, down = cv2.subtract(grain, five), cv2.subtract(five, grain)
-    out = cv2.subtract(cv2.add(img, cv2.merge([up, up, up])), cv2.merge([down, down, down]))
-    return np.asarray(cv2.GaussianBlur(out, (0, 0), 0.6), dtype=np.uint8)
+    """Pixel grain (+-5 grey levels, saturating) and a slight optical blur.
+
+    Computed in strips of rows with ``_BLUR_MARGIN_ROWS`` of context on each side (the sigma-0.6
+    blur's kernel reaches 2 rows), so the result is identical to the whole-image computation
+    while the temporaries stay strip-sized.
+    """
+    H = img.shape[0]
+    grain = rng.integers(0, 11, img.shape[:2], dtype=np.uint8)  # one draw: the same stream
+    out = np.empty_like(img)
+    for r0 in range(0, H, _STRIP_ROWS):
+        r1 = min(r0 + _STRIP_ROWS, H)
+        a0, a1 = max(r0 - _BLUR_MARGIN_ROWS, 0), min(r1 + _BLUR_MARGIN_ROWS, H)
+        g = grain[a0:a1]
+        five = np.full_like(g, 5)
+        up, down = cv2.subtract(g, five), cv2.subtract(five, g)
+        noisy = cv2.subtract(cv2.add(img[a0:a1], cv2.merge([up, up, up])),
+                             cv2.merge([down, down, down]))
+        out[r0:r1] = cv2.GaussianBlur(noisy, (0, 0), 0.6)[r0 - a0:r1 - a0]
+    return out
 
 
 def procedural_image(seed: int = 0, width_px: int = 4800, height_px: int = 4800,
@@ -351,17 +411,18 @@ def procedural_image(seed: int = 0, width_px: int = 4800, height_px: int = 4800,
     rng = np.random.default_rng(seed)
     W, H, s = width_px, height_px, 1.0 / gsd_m
     area_km2 = W * H * gsd_m**2 / 1e6
-    lo = _noise(rng, H, W, 25.0 * s)
-    mid = _noise(rng, H, W, 1.0 * s)
+    lo = _LazyNoise(rng, H, W, 25.0 * s)
+    lo_full = lo.crop(0, H, 0, W)  # coarse: whole (per-parcel crops would resize 7x the area)
+    mid = _LazyNoise(rng, H, W, 1.0 * s)  # fine: never whole, cropped per parcel (peak memory)
     img = np.zeros((H, W, 3), np.uint8)
     parcels = _parcels(rng, W, H, s)
-    kinds = _fields(rng, img, parcels, s, lo, mid)
-    del lo, mid  # two float32 full-size noise fields: free them before the next stages (peak RSS)
+    kinds = _fields(rng, img, parcels, s, lo_full, mid)
+    del lo, lo_full, mid
     forest = np.zeros((H, W), np.uint8)  # where trees grow
     for poly, kind in zip(parcels, kinds, strict=True):
         if kind == "forest":
             cv2.fillPoly(forest, [_pts(poly)], 255, cv2.LINE_8, _SHIFT)
-    clumps = _noise(rng, H, W, 18.0 * s) > 1.9
+    clumps = _LazyNoise(rng, H, W, 18.0 * s).above(1.9)
     block = np.zeros((H, W), np.uint8)  # where no tree may stand (water, roads, buildings)
     _water(rng, img, block, forest, s, area_km2)
     main, gravel, tracks = _road_paths(rng, W, H, s, area_km2)
@@ -377,15 +438,44 @@ def procedural_image(seed: int = 0, width_px: int = 4800, height_px: int = 4800,
             radius = round(rng.uniform(6, 14) * s)
             cv2.circle(forest, tuple(np.rint(at).astype(int).tolist()), radius, 255, -1)
     tree_zone = ((forest > 0) | clumps) & (block == 0)
+    del forest, clumps, block  # full-size masks no longer needed: free them first (peak memory)
     _trees(rng, img, tree_zone, s, spacing_m=3.4, density=0.85)
     return _sensor_look(rng, img)
 
 
-@functools.lru_cache(maxsize=2)
-def _cached_image(seed: int, width_px: int, height_px: int, gsd_m: float) -> ImageArray:
-    img = procedural_image(seed, width_px, height_px, gsd_m)
-    img.setflags(write=False)
-    return img
+def _cuts(W: int, H: int, gsd_m: float) -> list[tuple[int, int, int, int]]:
+    """``(r0, r1, c0, c1)`` of the 2x2 overlapping tiles, row-major from the north-west."""
+    ov = max(2, round(TILE_OVERLAP_M / gsd_m))
+    cuts_c, cuts_r = [(0, W // 2 + ov), (W // 2 - ov, W)], [(0, H // 2 + ov), (H // 2 - ov, H)]
+    return [(r0, r1, c0, c1) for r0, r1 in cuts_r for c0, c1 in cuts_c]
+
+
+_LIVE: dict[tuple[int, int, int, float], tuple[list[weakref.ref[ImageArray]], tuple[int, ...]]] = {}
+"""Per (seed, size, gsd): weak references to the tile images of the newest map built, and their
+CRC-32 when built (a changed image is never copied into a new map)."""
+
+
+def _tile_images(seed: int, width_px: int, height_px: int, gsd_m: float) -> list[ImageArray]:
+    """Fresh, writable 2x2 tile images of one procedural image.
+
+    Copied from the newest map of the same parameters while that map is alive and its tiles are
+    unchanged (CRC-32), otherwise generated again. Nothing is kept besides the maps themselves:
+    an earlier version cached the whole image, which doubled a replay's map memory (~70 MB).
+    """
+    key = (seed, width_px, height_px, gsd_m)
+    tiles: list[ImageArray] | None = None
+    if key in _LIVE:
+        refs, crcs = _LIVE[key]
+        live = [r() for r in refs]
+        if all(a is not None for a in live) and tuple(zlib.crc32(a) for a in live) == crcs:
+            tiles = [np.array(a) for a in live]
+    if tiles is None:
+        img = procedural_image(seed, width_px, height_px, gsd_m)
+        tiles = [np.array(img[r0:r1, c0:c1]) for r0, r1, c0, c1 in _cuts(width_px, height_px, gsd_m)]
+        del img
+        crcs = tuple(zlib.crc32(a) for a in tiles)
+    _LIVE[key] = ([weakref.ref(a) for a in tiles], crcs)
+    return tiles
 
 
 def procedural_map(seed: int = 0, size_m: tuple[float, float] = (1200.0, 1200.0),
@@ -395,30 +485,28 @@ def procedural_map(seed: int = 0, size_m: tuple[float, float] = (1200.0, 1200.0)
 
     ``size_m`` is ``(extent_north_m, extent_east_m)``. Neighbouring tiles overlap by
     ``TILE_OVERLAP_M`` metres on each side of the cut. With ``with_gap`` the north-east tile has no
-    imagery (a map gap with its footprint). The image for a (seed, size, gsd) is cached (two of
-    them) since it is immutable; the tiles are copies.
+    imagery (a map gap with its footprint). Each map owns writable tile images; building the same
+    map again while one is alive copies its (unchanged) tiles instead of generating them again.
     """
     size_n, size_e = (float(v) for v in size_m)
     if not (math.isfinite(size_n) and math.isfinite(size_e) and size_n > 0 and size_e > 0):
         raise MapError(f"procedural map: size {size_m} m must be positive")
     W, H = round(size_e / gsd_m), round(size_n / gsd_m)
-    image = _cached_image(int(seed), W, H, float(gsd_m))
+    images = _tile_images(int(seed), W, H, float(gsd_m))
     ltp = LocalTangentPlane(ORIGIN_LAT_DEG, ORIGIN_LON_DEG, ground_elevation_amsl_m)
     north_max, east_min = (H - 1) / 2 * gsd_m, -(W - 1) / 2 * gsd_m
-    ov = max(2, round(TILE_OVERLAP_M / gsd_m))
-    cuts_c, cuts_r = [(0, W // 2 + ov), (W // 2 - ov, W)], [(0, H // 2 + ov), (H // 2 - ov, H)]
     tiles = []
-    for ri, (r0, r1) in enumerate(cuts_r):
-        for ci, (c0, c1) in enumerate(cuts_c):
-            px = np.array([[c0 - 0.5, r0 - 0.5], [c1 - 0.5, r0 - 0.5], [c1 - 0.5, r1 - 0.5],
-                           [c0 - 0.5, r1 - 0.5]])
-            lat, lon, _ = ltp.geodetic_from_ned(north_max - px[:, 1] * gsd_m,
-                                                east_min + px[:, 0] * gsd_m)
-            name = f"procedural_{seed}_{'ns'[ri]}{'we'[ci]}"
-            gap = with_gap and ri == 0 and ci == 1
-            tiles.append(MapTile(name=name, corners_latlon=np.stack([lat, lon], axis=-1),
-                                 width=c1 - c0, height=r1 - r0,
-                                 image=None if gap else np.array(image[r0:r1, c0:c1])))
+    for k, (r0, r1, c0, c1) in enumerate(_cuts(W, H, gsd_m)):
+        ri, ci = divmod(k, 2)
+        px = np.array([[c0 - 0.5, r0 - 0.5], [c1 - 0.5, r0 - 0.5], [c1 - 0.5, r1 - 0.5],
+                       [c0 - 0.5, r1 - 0.5]])
+        lat, lon, _ = ltp.geodetic_from_ned(north_max - px[:, 1] * gsd_m,
+                                            east_min + px[:, 0] * gsd_m)
+        name = f"procedural_{seed}_{'ns'[ri]}{'we'[ci]}"
+        gap = with_gap and ri == 0 and ci == 1
+        tiles.append(MapTile(name=name, corners_latlon=np.stack([lat, lon], axis=-1),
+                             width=c1 - c0, height=r1 - r0,
+                             image=None if gap else images[k]))
     gmap = GeoMap(f"procedural_{seed}", tiles, ground_elevation_amsl_m,
                   source=f"builtin:procedural?seed={seed}",
                   origin_latlon=(ORIGIN_LAT_DEG, ORIGIN_LON_DEG))
