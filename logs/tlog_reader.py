@@ -99,12 +99,41 @@ _UNIX_AGREE_S = 0.5
 # ------------------------------------------------------------------------------------------------
 
 
+class _Fields:
+    """A parsed message's type and field values only (what the conversion needs), instead of the
+    pymavlink message object: the raw pass keeps every wanted message until the whole file is
+    read (source choice, boot segments and the receive-clock fit need all of them), and a
+    pymavlink message with its buffers and header costs several times more memory (measured on
+    an hour of 20 Hz telemetry: about +200 MB of RSS with the objects). Attribute access by field
+    name, as on the pymavlink message; ``get_type()`` as well."""
+
+    __slots__ = ("_type", "_values")
+    _index: dict[tuple[str, int], dict[str, int]] = {}
+
+    def __init__(self, msg: Any) -> None:
+        names = msg.get_fieldnames()
+        self._type = msg.get_type()
+        self._values = tuple(getattr(msg, n) for n in names)
+        key = (self._type, len(names))
+        if key not in _Fields._index:
+            _Fields._index[key] = {n: i for i, n in enumerate(names)}
+
+    def get_type(self) -> str:
+        return self._type
+
+    def __getattr__(self, name: str) -> Any:
+        try:
+            return self._values[_Fields._index[(self._type, len(self._values))][name]]
+        except KeyError:
+            raise AttributeError(f"{self._type} has no field {name!r}") from None
+
+
 @dataclass(slots=True)
 class _Raw:
     seq: int
     src: tuple[int, int]
     recv_s: float
-    msg: Any
+    msg: Any  # _Fields of the message
 
 
 @dataclass(slots=True)
@@ -186,7 +215,7 @@ def _scan(path: Path, dialect: str) -> _Scan:
                 if msg.autopilot != _MAV_AUTOPILOT_INVALID and msg.type != _MAV_TYPE_GCS:
                     scan.heartbeats[src] += 1
             elif mtype in STREAMS or mtype == _SYSTEM_TIME:
-                scan.wanted.append(_Raw(seq, src, float(msg._timestamp), msg))
+                scan.wanted.append(_Raw(seq, src, float(msg._timestamp), _Fields(msg)))
             seq += 1
         scan.corrupt = max(int(conn.mav.total_receive_errors), sum(scan.bad_data.values()))
     finally:
