@@ -36,7 +36,7 @@ class SensorConfig:
     airspeed_scale_sigma: float = _f(0.05, "initial uncertainty of the airspeed scale factor", "", min=0.0, max=0.5)
     height_sigma_m: float = _f(2.0, "height above ground error (baro drift, flat-ground model)", "m", min=0.0, max=100.0)
     wind_rw_mps_per_sqrt_s: float = _f(0.05, "wind random walk floor (slow change of the mean wind); gusts add turbulence_intensity", "m/s/sqrt(s)", min=0.0, max=5.0)
-    turbulence_intensity: float = _f(0.1, "gust 1-sigma per m/s of the estimated mean wind (MIL-F-8785C low altitude: 0.1); the wind random walk adds sqrt(2 (I |wind|)^2 / gust_correlation_s) (docs/fusion.md)", "", min=0.0, max=1.0)
+    turbulence_intensity: float = _f(0.1, "gust 1-sigma per m/s of the estimated mean wind (MIL-F-8785C low altitude: 0.1 vertical, more horizontally); adds 2 (I |wind|)^2 / gust_correlation_s to the wind random walk's variance rate (docs/fusion.md)", "", min=0.0, max=1.0)
     gust_correlation_s: float = _f(10.0, "gust correlation time of that turbulence model", "s", min=0.1, max=1000.0)
 
 

@@ -35,7 +35,8 @@ Process noise (:class:`ProcessNoise`, from :class:`fusion.config.SensorConfig`):
   ``2 σ² τ``: position variance grows by ``dt · 2 σ_v² τ · (s cos θ)²`` along the flight direction and by
   ``dt · 2 σ_ψ² τ · (s TAS cos θ)²`` across it. σ_v is applied to the true airspeed (the EAS→TAS
   ratio, below 1.1 under 2 km, is neglected);
-- wind: random walk ``wind_rw_mps_per_sqrt_s`` per axis, variance growth σ_w² · dt;
+- wind: random walk per axis, variance growth ``(σ_w² + 2 (I |ŵ|)² / τ_g) · dt`` (floor
+  ``wind_rw_mps_per_sqrt_s``, gusts from ``turbulence_intensity`` I and ``gust_correlation_s``);
 - heading bias: ``heading_bias_rw_deg_per_min`` is the 1-σ change over one minute, so the variance
   grows by ``rw² / 60 s`` per second;
 - airspeed scale: a random walk of ``airspeed_scale_sigma / 10`` per √minute (a slow calibration
