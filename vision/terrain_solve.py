@@ -11,7 +11,8 @@ Jacobian and the solution equal :func:`vision.localize.solve.solve_pose` (tested
 
 * :func:`project_terrain` — distorted pixels, depths and the analytic Jacobian (pinhole and
   Brown–Conrady), columns d/d(north, east, yaw[, roll, pitch, height]).
-* :func:`solve_terrain_pose` — Gauss–Newton / Levenberg like ``solve_pose``; returns its
+* :func:`solve_terrain_pose` — ``solve_pose`` itself with the points' heights (its
+  ``ground_up_m``), after the terrain inputs' checks; returns its
   :class:`~vision.localize.solve.PoseSolution` (``height_agl_m`` there is above the reference).
 * :func:`terrain_pixel_covariances`, :func:`terrain_attitude_jacobian` — the pixel noise model and
   the attitude Jacobian of ``solve.py`` with terrain points (the ground-point Jacobian follows the
@@ -34,7 +35,15 @@ from numpy.typing import ArrayLike, NDArray
 from fusion.errors import InputError
 from fusion.rotations import wrap_pi
 from vision.camera import CameraModel
-from vision.localize.solve import _MIN_DEPTH_M, PoseSolution, inflate, project_with_jacobian
+from vision.localize.solve import (
+    _MIN_DEPTH_M,
+    PoseSolution,
+    _apply_lower,
+    _whitener,
+    inflate,
+    project_with_jacobian,
+    solve_pose,
+)
 from vision.terrain import Terrain
 
 FloatArray = NDArray[np.float64]
@@ -68,26 +77,6 @@ def _pixel_cov(pixel_cov: ArrayLike | float, n: int) -> FloatArray:
     return S
 
 
-def whitener(S: FloatArray) -> FloatArray:
-    """``L_i`` with ``L_i^T L_i = S_i^-1`` (N, 2, 2), lower triangular."""
-    a = np.sqrt(S[:, 0, 0])
-    b = S[:, 1, 0] / a
-    c = np.sqrt(np.maximum(S[:, 1, 1] - b * b, 1e-300))
-    L = np.zeros(S.shape)
-    L[:, 0, 0] = 1.0 / a
-    L[:, 1, 0] = -b / (a * c)
-    L[:, 1, 1] = 1.0 / c
-    return L
-
-
-def apply_lower(L: FloatArray, v: FloatArray) -> FloatArray:
-    """``L_i @ v_i`` for ``v`` (N, 2) or (N, 2, K)."""
-    if v.ndim == 2:
-        return np.stack([L[:, 0, 0] * v[:, 0], L[:, 1, 0] * v[:, 0] + L[:, 1, 1] * v[:, 1]], axis=1)
-    a, b, c = L[:, 0, 0, None], L[:, 1, 0, None], L[:, 1, 1, None]
-    return np.stack([a * v[:, 0], b * v[:, 0] + c * v[:, 1]], axis=1)
-
-
 def solve_terrain_pose(
     camera: CameraModel, uv_px: ArrayLike, ground_ne_m: ArrayLike, ground_up_m: ArrayLike,
     roll_rad: float, pitch_rad: float, height_agl_m: float, initial: ArrayLike,
@@ -113,79 +102,8 @@ def solve_terrain_pose(
     x0 = np.asarray(initial, dtype=float)
     if x0.shape != (3,) or not np.all(np.isfinite(x0)):
         raise InputError(f"terrain solve: initial pose {initial!r} must be (north, east, yaw)")
-    a0 = np.array([roll_rad, pitch_rad, height_agl_m], dtype=float)
-    full = attitude_sigmas is not None
-    if full:
-        sig_a = np.asarray(attitude_sigmas, dtype=float)
-        if sig_a.shape != (3,) or not np.all(np.isfinite(sig_a)) or np.any(sig_a <= 0):
-            raise InputError(f"terrain solve: attitude sigmas {attitude_sigmas!r} must be 3 > 0")
-        x, prior_w = np.concatenate([x0, a0]), 1.0 / sig_a
-    else:
-        x, prior_w = x0.copy(), np.zeros(0)
-    P = len(x)
-    L = whitener(S)
-
-    def evaluate(xv: FloatArray) -> tuple[float, FloatArray, FloatArray, FloatArray, FloatArray,
-                                          BoolArray]:
-        a = xv[3:] if full else a0
-        proj, depth, J = project_terrain(camera, xv[:3], a[0], a[1], a[2], g, up, full)
-        ok = depth > _MIN_DEPTH_M
-        rw = apply_lower(L, np.where(ok[:, None], proj - uv, 0.0))
-        Jw = (apply_lower(L, J) * ok[:, None, None]).reshape(-1, P)
-        r_all, J_all = rw.reshape(-1), Jw
-        if full:
-            r_all = np.concatenate([r_all, (xv[3:] - a0) * prior_w])
-            J_all = np.concatenate([Jw, np.hstack([np.zeros((3, 3)), np.diag(prior_w)])])
-        return float(r_all @ r_all), r_all, J_all, rw, Jw, ok
-
-    cost, r_all, J_all, rw, Jpx, ok = evaluate(x)
-    lam, iterations, converged = 1e-9, 0, False
-    for iterations in range(1, max_iterations + 1):  # noqa: B007 (reported)
-        H, grad = J_all.T @ J_all, J_all.T @ r_all
-        accepted, step = False, np.zeros(P)
-        for _ in range(12):
-            try:
-                step = -np.asarray(np.linalg.solve(H + lam * np.diag(np.diag(H) + 1e-12), grad),
-                                   dtype=float)
-            except np.linalg.LinAlgError:
-                lam *= 10.0
-                continue
-            trial = evaluate(x + step)
-            if trial[0] <= cost * (1.0 + 1e-12) + 1e-18:
-                x = x + step
-                cost, r_all, J_all, rw, Jpx, ok = trial
-                lam, accepted = max(lam * 0.1, 1e-12), True
-                break
-            lam *= 10.0
-        if not accepted:
-            converged = True
-            break
-        metres = np.abs(step[[0, 1, 5]] if full else step[:2])
-        radians = np.abs(step[2:5] if full else step[2:3])
-        if np.all(metres < tol_m) and np.all(radians < 0.01 * tol_m):
-            converged = True
-            break
-    n_used = int(np.count_nonzero(ok))
-    chi2 = float(np.sum(rw * rw))
-    factor = max(chi2 / max(2 * n_used - P, 1), 1.0)
-    info = Jpx.T @ Jpx
-    if scale_by_residuals:
-        info = info / factor
-    if full:
-        info = info + np.diag(np.r_[0.0, 0.0, 0.0, prior_w**2])
-    ev = np.linalg.eigvalsh(info) if np.all(np.isfinite(info)) else np.zeros(1)
-    if n_used < 2 or ev[0] <= 1e-14 * ev[-1]:
-        raise InputError(f"terrain solve: geometry is degenerate ({n_used} usable points)")
-    cov_full = np.linalg.inv(info)
-    cov_full = 0.5 * (cov_full + cov_full.T)
-    a = x[3:] if full else a0
-    proj, _, _ = project_terrain(camera, x[:3], a[0], a[1], a[2], g, up, jacobian=False)
-    res = np.where(ok[:, None], proj - uv, 0.0)
-    rms = float(math.sqrt(np.sum(res * res) / max(n_used, 1)))
-    return PoseSolution(float(x[0]), float(x[1]), wrap_pi(float(x[2])), wrap_pi(float(a[0])),
-                        float(a[1]), float(a[2]), cov_full[:3, :3].copy(), cov_full, res,
-                        np.sum(rw * rw, axis=1), ok, rms, chi2, factor, iterations, converged,
-                        full)
+    return solve_pose(camera, uv, g, roll_rad, pitch_rad, height_agl_m, x0, S, max_iterations,
+                      scale_by_residuals, tol_m, attitude_sigmas, ground_up_m=up)
 
 
 def terrain_attitude_jacobian(camera: CameraModel, uv_px: FloatArray, ground_ne_m: FloatArray,
@@ -197,7 +115,7 @@ def terrain_attitude_jacobian(camera: CameraModel, uv_px: FloatArray, ground_ne_
     _, _, J = project_terrain(camera, solution.x, solution.roll_rad, solution.pitch_rad,
                               solution.height_agl_m, np.asarray(ground_ne_m)[keep],
                               np.asarray(ground_up_m)[keep], full=True)
-    Jw = apply_lower(whitener(S), J).reshape(-1, 6)
+    Jw = _apply_lower(_whitener(S), J).reshape(-1, 6)
     Jx, Ja = Jw[:, :3], Jw[:, 3:]
     return -np.asarray(np.linalg.solve(Jx.T @ Jx, Jx.T @ Ja), dtype=float)
 

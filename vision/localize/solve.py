@@ -234,6 +234,7 @@ def solve_pose(
     scale_by_residuals: bool = False,
     tol_m: float = 1e-10,
     attitude_sigmas: tuple[float, float, float] | None = None,
+    ground_up_m: ArrayLike | None = None,
 ) -> PoseSolution:
     """Least-squares camera ``(north_m, east_m, yaw_rad)`` from distorted pixels and ground points.
 
@@ -243,9 +244,20 @@ def solve_pose(
     (N, 2, 2) in px². ``attitude_sigmas`` ``(sigma_roll_rad, sigma_pitch_rad, sigma_height_m)``,
     all > 0, also solves roll, pitch and height with priors at the given values. Converges when
     the step is below ``tol_m`` metres (``tol_m / 100`` rad). Points whose ground point is behind
-    the camera at the current estimate get zero weight (``used`` False).
+    the camera at the current estimate get zero weight (``used`` False). ``ground_up_m`` (N,),
+    optional: the points' heights above the map's reference elevation (3-D map points from a DEM,
+    :mod:`vision.terrain_solve`; ``height_agl_m`` is then above the reference and only needs to
+    be finite), default flat ground.
     """
-    uv, g, S = _check_inputs(uv_px, ground_ne_m, pixel_cov, height_agl_m)
+    if ground_up_m is None:
+        uv, g, S = _check_inputs(uv_px, ground_ne_m, pixel_cov, height_agl_m)
+    else:
+        uv, g, S = _check_inputs(uv_px, ground_ne_m, pixel_cov, 1.0)
+        if not math.isfinite(height_agl_m):
+            raise InputError(f"solve: camera height {height_agl_m} m must be finite")
+    up = None if ground_up_m is None else np.asarray(ground_up_m, dtype=float)
+    if up is not None and (up.shape != (len(uv),) or not np.all(np.isfinite(up))):
+        raise InputError(f"solve: ground heights {up.shape} must be ({len(uv)},) and finite")
     x0 = np.asarray(initial, dtype=float)
     if x0.shape != (3,) or not np.all(np.isfinite(x0)):
         raise InputError(f"solve: initial pose {initial!r} must be a finite (north, east, yaw)")
@@ -270,7 +282,7 @@ def solve_pose(
             float, FloatArray, FloatArray, FloatArray, FloatArray, NDArray[np.bool_]]:
         a = xv[3:] if full else a0
         proj, depth, J = project_with_jacobian(camera, xv[:3], a[0], a[1], a[2], g, full,
-                                               with_jacobian)
+                                               with_jacobian, ground_up_m=up)
         ok = depth > _MIN_DEPTH_M
         diff = proj - uv
         if not ok.all():
@@ -341,7 +353,8 @@ def solve_pose(
     cov_full = np.linalg.inv(info)
     cov_full = 0.5 * (cov_full + cov_full.T)
     a = x[3:] if full else a0
-    proj, _, _ = project_with_jacobian(camera, x[:3], a[0], a[1], a[2], g, jacobian=False)
+    proj, _, _ = project_with_jacobian(camera, x[:3], a[0], a[1], a[2], g, jacobian=False,
+                                       ground_up_m=up)
     res = np.where(ok[:, None], proj - uv, 0.0)
     rms = float(math.sqrt(np.sum(res * res) / max(n_used, 1)))
     return PoseSolution(float(x[0]), float(x[1]), wrap_pi(float(x[2])), wrap_pi(float(a[0])),
