@@ -32,8 +32,8 @@ from numpy.typing import ArrayLike, NDArray
 
 from fusion.errors import InputError
 from vision.camera import CameraModel
-from vision.localize.solve import PoseSolution
-from vision.terrain_solve import _pixel_cov, apply_lower, project_terrain, whitener
+from vision.localize.solve import PoseSolution, _apply_lower, _whitener
+from vision.terrain_solve import _pixel_cov, project_terrain
 
 FloatArray = NDArray[np.float64]
 
@@ -94,9 +94,9 @@ def slope_check(
     uv, g = uv[keep], g[keep]
     proj, _, J = project_terrain(camera, solution.x, solution.roll_rad, solution.pitch_rad,
                                  solution.height_agl_m, g, np.zeros(len(g)), full=True)
-    L = whitener(S)
-    r = apply_lower(L, proj - uv).reshape(-1)
-    Jw = apply_lower(L, J)  # (N, 2, 6)
+    L = _whitener(S)
+    r = _apply_lower(L, proj - uv).reshape(-1)
+    Jw = _apply_lower(L, J)  # (N, 2, 6)
     d_up = -Jw[:, :, 5]  # d pixel / d u_i (the camera-to-point vector is (.., h - u_i))
     dn, de = g[:, 0] - solution.north_m, g[:, 1] - solution.east_m
     nuisance = Jw.reshape(len(g) * 2, 6)
