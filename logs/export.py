@@ -42,7 +42,7 @@ import os
 import tempfile
 import warnings
 import xml.etree.ElementTree as ET
-from collections.abc import Callable, Iterable
+from collections.abc import Callable, Iterable, Mapping
 from dataclasses import dataclass
 from datetime import UTC, datetime, timedelta
 from pathlib import Path
@@ -154,12 +154,18 @@ def _metadata(path: Path) -> dict[str, dict[str, str]]:
             if isinstance(r, Metadata)}
 
 
+def utc_offset_of(meta: Mapping[str, Mapping[str, str]]) -> float | None:
+    """UTC (Unix seconds) minus boot seconds from a recording's metadata records (its
+    :data:`TIME_METADATA` record), or None when absent, unreadable or not positive."""
+    offset = _finite(_float_or_none(meta.get(TIME_METADATA, {}).get("unix_minus_boot_s")))
+    return offset if offset is not None and offset > 0.0 else None
+
+
 def _time_mapping(meta: dict[str, dict[str, str]]) -> tuple[float | None, str]:
-    rec = meta.get(TIME_METADATA, {})
-    offset = _finite(_float_or_none(rec.get("unix_minus_boot_s")))
-    if offset is None or offset <= 0.0:
+    offset = utc_offset_of(meta)
+    if offset is None:
         return None, "boot time (the recording has no UTC mapping)"
-    return offset, f"UTC ({rec.get('source', 'recording metadata')})"
+    return offset, f"UTC ({meta[TIME_METADATA].get('source', 'recording metadata')})"
 
 
 def _float_or_none(text: str | None) -> float | None:

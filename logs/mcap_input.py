@@ -36,6 +36,7 @@ from fusion.config import FbnavConfig, config_from_toml
 from fusion.errors import InputError, InvalidSampleError
 from fusion.types import AirDataSample, AttitudeSample, CameraFrame, GpsSample
 from logs import mcap_io as ch
+from logs.export import utc_offset_of
 from logs.flight_log import LogReport, TelemetryLog, sorted_unique, stream_stats
 from logs.video import FrameReport, UnreadableFrame, _Counts
 from vision.camera import CameraModel, camera_from_toml
@@ -86,20 +87,9 @@ def read_recorded_log(path: str | Path) -> TelemetryLog:
                        skip_reasons=dict(skips), warnings=tuple(notes),
                        stream_sources={_SAMPLES[t][0]: t for t in _SAMPLES},
                        gps_time_source="recorded t_s (boot time)",
-                       utc_minus_boot_s=_recorded_utc(p))
+                       utc_minus_boot_s=utc_offset_of(ch.read_metadata(p)))
     return TelemetryLog(streams["ATTITUDE"], streams["VFR_HUD"], streams["GPS_RAW_INT"], (),
                         report)
-
-
-def _recorded_utc(path: Path) -> float | None:
-    """The recording's ``time`` metadata (UTC minus boot time, s), carried into a re-replay so
-    its exports keep UTC; None when absent or unreadable."""
-    raw = ch.read_metadata(path).get("time", {}).get("unix_minus_boot_s")
-    try:
-        value = float(raw) if raw is not None else None
-    except (TypeError, ValueError):
-        return None
-    return value if value is not None and math.isfinite(value) else None
 
 
 @dataclass(frozen=True, slots=True)
