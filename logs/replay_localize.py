@@ -76,27 +76,25 @@ def make_localizer(config: FbnavConfig, geo_map: GeoMap, camera: CameraModel) ->
     from vision.localize.robust import RobustLocalizer
 
     robust = RobustLocalizer(geo_map, camera, v, config.sensors, seed=config.seed)
+    inner: Localizer = robust
+    source: object = robust  # what keeps the registration the covariance correction reads
+    terrain = None
     if v.dem:
-        from vision.localize.terrain_localizer import TerrainLocalizer
         from vision.terrain import load_terrain
 
         terrain = load_terrain(v.dem, geo_map)
-        if not terrain.is_flat:
-            dem_loc = TerrainLocalizer(robust, terrain, camera)
-            if not v.consistency:
-                return dem_loc
-            from vision.localize.consistency import DEFAULT_MODEL, ConsistentLocalizer
+    if terrain is not None and not terrain.is_flat:
+        from vision.localize.terrain_localizer import TerrainLocalizer
 
-            return ConsistentLocalizer(dem_loc, DEFAULT_MODEL, source=dem_loc)
-    inner: Localizer = robust
-    if v.slope_check:
+        inner = source = TerrainLocalizer(robust, terrain, camera)
+    elif v.slope_check:
         from vision.localize.terrain_localizer import SlopeMonitor
 
         inner = SlopeMonitor(robust)
     if v.consistency:
         from vision.localize.consistency import DEFAULT_MODEL, ConsistentLocalizer
 
-        inner = ConsistentLocalizer(inner, DEFAULT_MODEL, source=robust)
+        inner = ConsistentLocalizer(inner, DEFAULT_MODEL, source=source)
     return inner
 
 
