@@ -120,7 +120,10 @@ def test_dem_scenario_renders_over_the_terrain_and_records_clearance(small_plan,
         terrain_clearance_m(plan.trajectory.at(plan.frame_t_s), plan.terrain))))
     with (out / "truth.csv").open() as fh:
         assert tuple(next(csv.DictReader(fh)).keys()) == TRUTH_COLUMNS
-    steep = dataclasses.replace(SMALL, dem="builtin:hill?height_m=150&sigma_m=200")
+    # a hill centred under the placed track's start rises to within 10 m of the 80 m track
+    n0, e0 = small_plan.trajectory.north_m[0], small_plan.trajectory.east_m[0]
+    steep = dataclasses.replace(
+        SMALL, dem=f"builtin:hill?height_m=150&sigma_m=200&north_m={n0:.1f}&east_m={e0:.1f}")
     with pytest.raises(InputError, match="above the terrain"):
         plan_simulation(steep)
 
