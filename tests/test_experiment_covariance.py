@@ -94,6 +94,17 @@ def test_fix_rate_denominator_comes_from_truth() -> None:
     assert s.eligible == 3 and s.fix_rate == pytest.approx(2 / 3) and s.fixes == 3
 
 
+def test_effective_fraction_equals_the_brute_force_pair_sum() -> None:
+    rng = np.random.default_rng(4)
+    g = np.concatenate([rng.uniform(0.0, 40.0, (150, 2)), rng.normal(20.0, 0.5, (30, 2))])
+    L = 1.5
+    d2 = np.sum((g[:, None, :] - g[None, :, :]) ** 2, axis=2)
+    rho = np.where(d2 <= (5.0 * L) ** 2, np.exp(-0.5 * d2 / L**2), 0.0)  # the cutoff at 5 L
+    assert effective_fraction(g, L) == pytest.approx(len(g) ** 2 / rho.sum() / len(g), rel=1e-12)
+    with pytest.raises(InputError, match="NaN"):
+        effective_fraction(np.array([[0.0, 0.0], [np.nan, 1.0]]), L)
+
+
 def test_effective_fraction_of_clustered_and_spread_points() -> None:
     rng = np.random.default_rng(2)
     clustered = rng.normal(0.0, 0.01, (40, 2))  # one spot: 40 points are one measurement

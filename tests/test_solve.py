@@ -94,6 +94,37 @@ def test_analytic_jacobian_matches_central_differences() -> None:
         assert np.abs(numeric - J[:, :, k]).max() < 1e-5 * scale + 1e-7
 
 
+def test_compiled_solve_reaches_the_minimum_an_independent_optimiser_finds() -> None:
+    """The compiled Levenberg-Marquardt (kernels.lm_pose) against scipy's least_squares on the
+    same whitened cost (pixel noise, per-point 2x2 covariances, attitude priors off the truth)."""
+    from scipy.optimize import least_squares
+
+    cam = DISTORTED
+    uv, ground = _scene(cam, 80, seed=9)
+    rng = np.random.default_rng(9)
+    uv = uv + rng.normal(0.0, 0.7, uv.shape)
+    A = rng.normal(0.0, 0.4, (len(uv), 2, 2))
+    S = np.eye(2) * 0.5 + A @ np.transpose(A, (0, 2, 1))  # random SPD pixel covariances
+    a0, sig = np.array([ROLL + 0.004, PITCH - 0.003, H + 1.5]), np.array([0.01, 0.01, 2.0])
+    start = (NE[0] + 6.0, NE[1] - 4.0, YAW + 0.02)
+    sol = solve_pose(cam, uv, ground, *a0, start, S, attitude_sigmas=tuple(sig), tol_m=1e-9)
+    Li = np.linalg.cholesky(np.linalg.inv(S))  # Li Li^T = S^-1: whiten with Li^T
+
+    def residuals(p: np.ndarray) -> np.ndarray:
+        proj, _, _ = project_with_jacobian(cam, p[:3], p[3], p[4], p[5], ground, jacobian=False)
+        r = np.einsum("nji,nj->ni", Li, proj - uv)
+        return np.concatenate([r.ravel(), (p[3:] - a0) / sig])
+
+    ref = least_squares(residuals, np.r_[start, a0], method="lm", xtol=1e-14, ftol=1e-14)
+    got = np.r_[sol.x, sol.roll_rad, sol.pitch_rad, sol.height_agl_m]
+    assert np.abs(got[[0, 1, 5]] - ref.x[[0, 1, 5]]).max() < 1e-5  # metres
+    assert np.abs(got[2:5] - ref.x[2:5]).max() < 1e-7  # radians
+    assert sol.chi2 == pytest.approx(float(np.sum(residuals(ref.x)[:-3] ** 2)), rel=1e-6)
+    # the covariance is the inverse Gauss-Newton information at the optimum
+    J = ref.jac
+    assert np.allclose(sol.covariance_full, np.linalg.inv(J.T @ J), rtol=1e-4, atol=1e-12)
+
+
 def test_attitude_jacobian_matches_re_solving() -> None:
     cam = CameraModel.default()
     uv, ground = _scene(cam, 50, seed=4)

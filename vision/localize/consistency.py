@@ -44,11 +44,11 @@ from typing import Any
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
-from scipy.spatial import cKDTree
 
 from fusion.errors import InputError
 from fusion.localizer import Localizer, LocalizerPrior
 from fusion.types import CameraFrame, NoFix, VisionFix
+from vision.localize.kernels import gaussian_pair_sum
 
 FloatArray = NDArray[np.float64]
 
@@ -60,8 +60,9 @@ def effective_fraction(ground_ne_m: ArrayLike, correlation_m: float) -> float:
     """``N_eff / N`` of points whose errors correlate as ``exp(-d^2 / (2 L^2))`` (1 when L = 0).
 
     ``ground_ne_m`` (N, 2) metres. ``N_eff = N^2 / sum_ij rho(d_ij)``; the result is in (0, 1].
-    Pairs within ``CUTOFF_SIGMAS * L`` come from a k-d tree (scipy), so the cost grows with the
-    number of close pairs, not with ``N^2``.
+    Only pairs within ``CUTOFF_SIGMAS * L`` count (a compiled sweep along north,
+    :func:`vision.localize.kernels.gaussian_pair_sum`): the cost grows with the number of
+    close pairs, not with ``N^2``.
     """
     g = np.asarray(ground_ne_m, dtype=float).reshape(-1, 2)
     if not (math.isfinite(correlation_m) and correlation_m >= 0.0):
@@ -69,9 +70,12 @@ def effective_fraction(ground_ne_m: ArrayLike, correlation_m: float) -> float:
     n = len(g)
     if n <= 1 or correlation_m == 0.0:
         return 1.0
-    pairs = cKDTree(g).query_pairs(CUTOFF_SIGMAS * correlation_m, output_type="ndarray")
-    d2 = np.sum((g[pairs[:, 0]] - g[pairs[:, 1]]) ** 2, axis=1)
-    total = n + 2.0 * float(np.exp(-0.5 * d2 / correlation_m**2).sum())
+    if not np.all(np.isfinite(g)):
+        raise InputError("consistency: ground points contain NaN or inf")
+    order = np.argsort(g[:, 0], kind="stable")
+    total = n + 2.0 * gaussian_pair_sum(np.ascontiguousarray(g[order, 0]),
+                                        np.ascontiguousarray(g[order, 1]), float(correlation_m),
+                                        CUTOFF_SIGMAS * float(correlation_m))
     return float(min(1.0, n / total))
 
 

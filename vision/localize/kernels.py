@@ -1,5 +1,11 @@
-"""Compiled inner loops of the robust matcher (numba): gated Hamming nearest neighbours and the
-solve's projection with its Jacobian.
+"""Compiled inner loops of the robust matcher (numba): gated Hamming nearest neighbours, the
+solve's projection with its Jacobian, the whole Levenberg-Marquardt pose solve (normal equations
+accumulated in one pass, a small Cholesky solve; :func:`lm_pose`), and the consistency
+correction's Gaussian pair sum.
+
+Why the solve is compiled too: its numpy version spent ~1.4 ms a frame in small-array overhead
+(~5 evaluations per solve, ~1.7 solves a frame, each evaluation a dozen numpy calls on
+(N, 2, 6) arrays); the kernel does a solve in ~50 us.
 
 Why numba (``docs/architecture.md``, dependencies): the matcher's descriptor comparisons are
 hundreds of thousands of 256-bit Hamming distances per frame. OpenCV 5.1's pip wheel computes them
@@ -164,3 +170,249 @@ def project_points(M, g, up, n, e, h, intr, dist, has_dist, n_par, min_depth, uv
             dyn = (dp[1, k] - yn * dp[2, k]) * iz
             J[i, 0, k] = fx * (j11 * dxn + j12 * dyn)
             J[i, 1, k] = fy * (j12 * dxn + j22 * dyn)
+
+
+@njit(cache=True, nogil=True)
+def normal_equations(M, g, up, n, e, h, intr, dist, has_dist, n_par, min_depth, uv_obs,
+                     la, lb, lc, H, b, rw, res, ok):
+    """Whitened Gauss-Newton normal equations of the pixel residuals, in one pass.
+
+    Projects as :func:`project_points` (same arguments ``M`` .. ``min_depth``), then for each
+    point ``i`` with depth above ``min_depth``: residual ``res_i = uv_i - uv_obs_i`` (px),
+    whitened ``rw_i = L_i res_i`` with the lower-triangular ``L_i = [[la_i, 0], [lb_i, lc_i]]``
+    (``L_i^T L_i`` = the inverse pixel covariance), and the whitened Jacobian rows ``L_i J_i``.
+    Fills ``H`` (n_par, n_par) = sum J_w^T J_w, ``b`` (n_par,) = sum J_w^T r_w, ``rw`` and
+    ``res`` (N, 2) and ``ok`` (N,) (False, with zero rows, for points at or behind the camera);
+    returns the cost sum |r_w|^2. ``n_par`` 0 fills only the residuals.
+    """
+    N = g.shape[0]
+    uv = np.empty((N, 2))
+    z = np.empty(N)
+    J = np.empty((N, 2, n_par))
+    project_points(M, g, up, n, e, h, intr, dist, has_dist, n_par, min_depth, uv, z, J)
+    for k in range(n_par):
+        b[k] = 0.0
+        for m in range(n_par):
+            H[k, m] = 0.0
+    jw0 = np.empty(n_par)
+    jw1 = np.empty(n_par)
+    cost = 0.0
+    for i in range(N):
+        if not z[i] > min_depth:
+            ok[i] = False
+            res[i, 0] = res[i, 1] = rw[i, 0] = rw[i, 1] = 0.0
+            continue
+        ok[i] = True
+        d0 = uv[i, 0] - uv_obs[i, 0]
+        d1 = uv[i, 1] - uv_obs[i, 1]
+        res[i, 0], res[i, 1] = d0, d1
+        r0 = la[i] * d0
+        r1 = lb[i] * d0 + lc[i] * d1
+        rw[i, 0], rw[i, 1] = r0, r1
+        cost += r0 * r0 + r1 * r1
+        for k in range(n_par):
+            jw0[k] = la[i] * J[i, 0, k]
+            jw1[k] = lb[i] * J[i, 0, k] + lc[i] * J[i, 1, k]
+        for k in range(n_par):
+            b[k] += jw0[k] * r0 + jw1[k] * r1
+            for m in range(k, n_par):
+                H[k, m] += jw0[k] * jw0[m] + jw1[k] * jw1[m]
+    for k in range(n_par):
+        for m in range(k + 1, n_par):
+            H[m, k] = H[k, m]
+    return cost
+
+
+@njit(cache=True, nogil=True)
+def _mm3(X, Y, out):
+    """``out = X @ Y`` for 3×3 arrays (no BLAS inside numba)."""
+    for i in range(3):
+        for j in range(3):
+            out[i, j] = X[i, 0] * Y[0, j] + X[i, 1] * Y[1, j] + X[i, 2] * Y[2, j]
+
+
+@njit(cache=True, nogil=True)
+def pose_matrices(B, yaw, roll, pitch, M):
+    """Fill ``M`` (4, 3, 3) of :func:`project_points` for a camera at ``yaw, roll, pitch`` (rad,
+    the body's Z-Y-X Euler angles) with ``body_R_cam`` = ``B``: ``cam_R_nav`` = (Rz Ry Rx B)^T,
+    then ``dRz Ry Rx B``, ``Rz Ry dRx B``, ``Rz dRy Rx B``."""
+    cr, sr = np.cos(roll), np.sin(roll)
+    cp, sp = np.cos(pitch), np.sin(pitch)
+    c, s = np.cos(yaw), np.sin(yaw)
+    Rx = np.array(((1.0, 0.0, 0.0), (0.0, cr, -sr), (0.0, sr, cr)))
+    dRx = np.array(((0.0, 0.0, 0.0), (0.0, -sr, -cr), (0.0, cr, -sr)))
+    Ry = np.array(((cp, 0.0, sp), (0.0, 1.0, 0.0), (-sp, 0.0, cp)))
+    dRy = np.array(((-sp, 0.0, cp), (0.0, 0.0, 0.0), (-cp, 0.0, -sp)))
+    Rz = np.array(((c, -s, 0.0), (s, c, 0.0), (0.0, 0.0, 1.0)))
+    dRz = np.array(((-s, -c, 0.0), (c, -s, 0.0), (0.0, 0.0, 0.0)))
+    T1, T2, A = np.empty((3, 3)), np.empty((3, 3)), np.empty((3, 3))
+    _mm3(Rx, B, T1)
+    _mm3(Ry, T1, A)  # A = Ry Rx B
+    _mm3(Rz, A, T2)
+    for i in range(3):
+        for j in range(3):
+            M[0, i, j] = T2[j, i]
+    _mm3(dRz, A, M[1])
+    _mm3(dRx, B, T1)
+    _mm3(Ry, T1, T2)
+    _mm3(Rz, T2, M[2])
+    _mm3(Rx, B, T1)
+    _mm3(dRy, T1, T2)
+    _mm3(Rz, T2, M[3])
+
+
+@njit(cache=True, nogil=True)
+def _evaluate(B, intr, dist, has_dist, g, up, uv_obs, la, lb, lc, x, a0, prior_w2, full, n_par,
+              min_depth, M, H, b, H_px, rw, res, ok):
+    """Cost at ``x`` with the attitude priors (``full``); fills the normal equations ``H``,
+    ``b`` (priors included) and ``H_px`` (pixels only) and the residual arrays."""
+    if full:
+        roll, pitch, h = x[3], x[4], x[5]
+    else:
+        roll, pitch, h = a0[0], a0[1], a0[2]
+    pose_matrices(B, x[2], roll, pitch, M)
+    cost = normal_equations(M, g, up, x[0], x[1], h, intr, dist, has_dist, n_par, min_depth,
+                            uv_obs, la, lb, lc, H_px, b, rw, res, ok)
+    for k in range(n_par):
+        for m in range(n_par):
+            H[k, m] = H_px[k, m]
+    if full:
+        for k in range(3):
+            dx = x[3 + k] - a0[k]
+            cost += dx * dx * prior_w2[k]
+            if n_par:
+                H[3 + k, 3 + k] += prior_w2[k]
+                b[3 + k] += prior_w2[k] * dx
+    return cost
+
+
+@njit(cache=True, nogil=True)
+def _cholesky_solve(A, rhs, out):
+    """Solve ``A out = rhs`` for symmetric positive definite ``A`` (P×P); False if not PD."""
+    P = A.shape[0]
+    L = np.zeros((P, P))
+    for j in range(P):
+        d = A[j, j]
+        for k in range(j):
+            d -= L[j, k] * L[j, k]
+        if not d > 0.0:
+            return False
+        L[j, j] = np.sqrt(d)
+        for i in range(j + 1, P):
+            v = A[i, j]
+            for k in range(j):
+                v -= L[i, k] * L[j, k]
+            L[i, j] = v / L[j, j]
+    y = np.empty(P)
+    for i in range(P):
+        v = rhs[i]
+        for k in range(i):
+            v -= L[i, k] * y[k]
+        y[i] = v / L[i, i]
+    for i in range(P - 1, -1, -1):
+        v = y[i]
+        for k in range(i + 1, P):
+            v -= L[k, i] * out[k]
+        out[i] = v / L[i, i]
+    return np.all(np.isfinite(out))
+
+
+@njit(cache=True, nogil=True)
+def _small_step(step, full, tol_m):
+    if full:
+        return (abs(step[0]) < tol_m and abs(step[1]) < tol_m and abs(step[5]) < tol_m
+                and abs(step[2]) < 0.01 * tol_m and abs(step[3]) < 0.01 * tol_m
+                and abs(step[4]) < 0.01 * tol_m)
+    return abs(step[0]) < tol_m and abs(step[1]) < tol_m and abs(step[2]) < 0.01 * tol_m
+
+
+@njit(cache=True, nogil=True)
+def lm_pose(B, intr, dist, has_dist, g, up, uv_obs, la, lb, lc, x, a0, prior_w2, full,
+            max_iterations, tol_m, min_depth, H_px, rw, res, ok):
+    """Levenberg-Marquardt on the whitened pixel residuals, in place on ``x`` (P = 3 or 6).
+
+    The loop of :func:`vision.localize.solve.solve_pose` (which documents it): damping
+    ``lam (diag H + 1e-12)``, a step accepted when it does not raise the cost, converged when a
+    step is below ``tol_m`` metres and ``tol_m / 100`` radians (taken without re-evaluation) or
+    no descent direction is left. On return ``H_px``, ``rw`` and ``ok`` are those of the last
+    accepted iterate and ``res`` the raw pixel residuals at the final ``x`` (zero where not
+    ``ok``). Returns ``(iterations, converged)``.
+    """
+    P = x.shape[0]
+    N = g.shape[0]
+    M = np.zeros((4, 3, 3))
+    H, b = np.empty((P, P)), np.empty(P)
+    tH, tb, tH_px = np.empty((P, P)), np.empty(P), np.empty((P, P))
+    t_rw, t_res, t_ok = np.empty((N, 2)), np.empty((N, 2)), np.empty(N, dtype=np.bool_)
+    cost = _evaluate(B, intr, dist, has_dist, g, up, uv_obs, la, lb, lc, x, a0, prior_w2, full,
+                     P, min_depth, M, H, b, H_px, rw, res, ok)
+    lam = 1e-9
+    iterations, converged = 0, False
+    damped, step, rhs, xt = np.empty((P, P)), np.zeros(P), np.empty(P), np.empty(P)
+    for it in range(1, max_iterations + 1):
+        iterations = it
+        accepted = False
+        for _ in range(12):
+            for k in range(P):
+                rhs[k] = -b[k]
+                for m in range(P):
+                    damped[k, m] = H[k, m]
+                damped[k, k] += lam * (H[k, k] + 1e-12)
+            if not _cholesky_solve(damped, rhs, step):
+                lam *= 10.0
+                continue
+            if _small_step(step, full, tol_m):
+                for k in range(P):
+                    x[k] += step[k]
+                accepted = True
+                break
+            for k in range(P):
+                xt[k] = x[k] + step[k]
+            tc = _evaluate(B, intr, dist, has_dist, g, up, uv_obs, la, lb, lc, xt, a0,
+                           prior_w2, full, P, min_depth, M, tH, tb, tH_px, t_rw, t_res, t_ok)
+            if tc <= cost * (1.0 + 1e-12) + 1e-18:
+                x[:] = xt
+                cost = tc
+                H[:, :], b[:], H_px[:, :] = tH, tb, tH_px
+                rw[:, :], ok[:] = t_rw, t_ok
+                lam = max(lam * 0.1, 1e-12)
+                accepted = True
+                break
+            lam *= 10.0
+        if not accepted:
+            converged = True
+            break
+        if _small_step(step, full, tol_m):
+            converged = True
+            break
+    # raw residuals at the final x (no Jacobian), masked by the last iterate's usable points
+    _evaluate(B, intr, dist, has_dist, g, up, uv_obs, la, lb, lc, x, a0, prior_w2, full, 0,
+              min_depth, M, tH, tb, tH_px, t_rw, res, t_ok)
+    for i in range(N):
+        if not ok[i]:
+            res[i, 0] = res[i, 1] = 0.0
+    return iterations, converged
+
+
+@njit(cache=True, nogil=True)
+def gaussian_pair_sum(north_sorted, east, correlation_m, cutoff_m):
+    """``sum_{i<j, d_ij <= cutoff} exp(-d_ij^2 / (2 L^2))`` over points sorted by north (m).
+
+    ``north_sorted`` (N,) ascending and ``east`` (N,) in the same order; the sweep along north
+    stops a point's partners at ``cutoff_m`` (the consistency correction's pair sum,
+    :func:`vision.localize.consistency.effective_fraction`).
+    """
+    n = north_sorted.shape[0]
+    c2 = cutoff_m * cutoff_m
+    k = -0.5 / (correlation_m * correlation_m)
+    total = 0.0
+    for i in range(n):
+        for j in range(i + 1, n):
+            dn = north_sorted[j] - north_sorted[i]
+            if dn > cutoff_m:
+                break
+            de = east[j] - east[i]
+            d2 = dn * dn + de * de
+            if d2 <= c2:
+                total += np.exp(k * d2)
+    return total

@@ -489,4 +489,9 @@ def _min_spread_m(ne: FloatArray) -> float:
     """Standard deviation of points along their least spread direction (m)."""
     if len(ne) < 3:
         return 0.0
-    return float(math.sqrt(max(float(np.linalg.eigvalsh(np.cov(ne.T))[0]), 0.0)))
+    d = ne - ne.mean(axis=0)
+    a, c = float(d[:, 0] @ d[:, 0]), float(d[:, 1] @ d[:, 1])
+    b = float(d[:, 0] @ d[:, 1])
+    k = 1.0 / (len(ne) - 1)  # the smaller eigenvalue of the sample covariance, closed form
+    smallest = 0.5 * (a + c) * k - math.hypot(0.5 * (a - c) * k, b * k)
+    return math.sqrt(max(smallest, 0.0))

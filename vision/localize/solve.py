@@ -44,9 +44,9 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
 from fusion.errors import InputError
-from fusion.rotations import rot_x, rot_y, wrap_pi
+from fusion.rotations import wrap_pi
 from vision.camera import CameraModel
-from vision.localize.kernels import project_points
+from vision.localize.kernels import lm_pose, pose_matrices, project_points
 
 FloatArray = NDArray[np.float64]
 
@@ -92,21 +92,6 @@ class PoseSolution:
         return np.array([self.north_m, self.east_m, self.yaw_rad])
 
 
-@lru_cache(maxsize=64)
-def _rotations(camera: CameraModel, roll_rad: float, pitch_rad: float) -> tuple[FloatArray, ...]:
-    """``(A, dA/droll, dA/dpitch)`` with ``A = Ry(pitch) Rx(roll) body_R_cam`` (cached, read-only)."""
-    B = camera.body_R_cam
-    cr, sr = math.cos(roll_rad), math.sin(roll_rad)
-    cp, sp = math.cos(pitch_rad), math.sin(pitch_rad)
-    dRx = np.array([[0.0, 0.0, 0.0], [0.0, -sr, -cr], [0.0, cr, -sr]])
-    dRy = np.array([[-sp, 0.0, cp], [0.0, 0.0, 0.0], [-cp, 0.0, -sp]])
-    Ry, Rx = rot_y(pitch_rad), rot_x(roll_rad)
-    out = (Ry @ Rx @ B, Ry @ dRx @ B, dRy @ Rx @ B)
-    for m in out:
-        m.setflags(write=False)
-    return out
-
-
 def project_with_jacobian(
     camera: CameraModel,
     x: ArrayLike,
@@ -129,41 +114,30 @@ def project_with_jacobian(
     pixels of points with depth below 1 mm are not meaningful (callers mask them).
     """
     n, e, yaw = (float(v) for v in np.asarray(x, dtype=float))
-    h = float(height_agl_m)
-    A, dA_roll, dA_pitch = _rotations(camera, float(roll_rad), float(pitch_rad))
-    c, s = math.cos(yaw), math.sin(yaw)
-    Rz = np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
-    C = (Rz @ A).T  # cam_R_nav
     g = np.ascontiguousarray(ground_ne_m, dtype=float).reshape(-1, 2)
     N = len(g)
     up = np.zeros(N) if ground_up_m is None else np.ascontiguousarray(
         np.broadcast_to(np.asarray(ground_up_m, dtype=float), (N,)))
     P = (6 if full else 3) if jacobian else 0
+    B, intr, dist, has_dist = _camera_arrays(camera)
     M = np.zeros((4, 3, 3))
-    M[0] = C
-    if P:
-        dRz = np.array([[-s, -c, 0.0], [c, -s, 0.0], [0.0, 0.0, 0.0]])
-        M[1] = dRz @ A
-        if full:
-            M[2], M[3] = Rz @ dA_roll, Rz @ dA_pitch
+    pose_matrices(B, yaw, float(roll_rad), float(pitch_rad), M)
     uv, z, J = np.empty((N, 2)), np.empty(N), np.empty((N, 2, P))
-    project_points(M, g, up, n, e, h, _intrinsics(camera), _distortion(camera),
-                   camera.has_distortion, P, _MIN_DEPTH_M, uv, z, J)
+    project_points(M, g, up, n, e, float(height_agl_m), intr, dist, has_dist, P, _MIN_DEPTH_M,
+                   uv, z, J)
     return uv, z, J
 
 
 @lru_cache(maxsize=16)
-def _intrinsics(camera: CameraModel) -> FloatArray:
-    out = np.array([camera.fx, camera.fy, camera.cx, camera.cy], dtype=float)
-    out.setflags(write=False)
-    return out
-
-
-@lru_cache(maxsize=16)
-def _distortion(camera: CameraModel) -> FloatArray:
-    out = np.array([camera.k1, camera.k2, camera.k3, camera.p1, camera.p2], dtype=float)
-    out.setflags(write=False)
-    return out
+def _camera_arrays(camera: CameraModel) -> tuple[FloatArray, FloatArray, FloatArray, bool]:
+    """``(body_R_cam, [fx, fy, cx, cy], [k1, k2, k3, p1, p2], has_distortion)`` for the kernels
+    (cached, read-only)."""
+    B = np.ascontiguousarray(camera.body_R_cam, dtype=float)
+    intr = np.array([camera.fx, camera.fy, camera.cx, camera.cy], dtype=float)
+    dist = np.array([camera.k1, camera.k2, camera.k3, camera.p1, camera.p2], dtype=float)
+    for m in (B, intr, dist):
+        m.setflags(write=False)
+    return B, intr, dist, bool(camera.has_distortion)
 
 
 def _check_inputs(
@@ -175,7 +149,7 @@ def _check_inputs(
         raise InputError(f"solve: pixels {uv.shape} and ground points {g.shape} must both be (N, 2)")
     if len(uv) < 2:
         raise InputError(f"solve: {len(uv)} correspondence(s); at least 2 are needed")
-    if not (np.all(np.isfinite(uv)) and np.all(np.isfinite(g))):
+    if not (np.isfinite(uv).all() and np.isfinite(g).all()):
         raise InputError("solve: pixels or ground points contain NaN or inf")
     if not (math.isfinite(height_agl_m) and height_agl_m > 0.0):
         raise InputError(f"solve: height above ground {height_agl_m} m must be positive")
@@ -186,9 +160,11 @@ def _check_inputs(
         S = np.broadcast_to(np.eye(2) * float(S) ** 2, (len(uv), 2, 2))
     elif S.shape != (len(uv), 2, 2):
         raise InputError(f"solve: pixel covariance shape {S.shape}, expected ({len(uv)}, 2, 2)")
-    det = S[:, 0, 0] * S[:, 1, 1] - S[:, 0, 1] * S[:, 1, 0]
-    if not (np.all(np.isfinite(S)) and np.all(det > 0.0) and np.all(S[:, 0, 0] > 0.0)):
-        raise InputError("solve: pixel covariances must be finite and positive definite")
+    else:
+        det = S[:, 0, 0] * S[:, 1, 1] - S[:, 0, 1] * S[:, 1, 0]
+        # (det > 0 and S00 > 0 are False for NaN; inf entries fail the finiteness check)
+        if not ((det > 0.0).all() and (S[:, 0, 0] > 0.0).all() and np.isfinite(S).all()):
+            raise InputError("solve: pixel covariances must be finite and positive definite")
     return uv, g, S
 
 
@@ -275,99 +251,44 @@ def solve_pose(
     P = len(x)
     L = _whitener(S)
     la, lb, lc = L[:, 0, 0].copy(), L[:, 1, 0].copy(), L[:, 1, 1].copy()
-    n2 = 2 * len(uv)
-    prior_J = np.hstack([np.zeros((3, 3)), np.diag(prior_w)]) if full else np.zeros((0, P))
-
-    def evaluate(xv: FloatArray, with_jacobian: bool) -> tuple[
-            float, FloatArray, FloatArray, FloatArray, FloatArray, NDArray[np.bool_]]:
-        a = xv[3:] if full else a0
-        proj, depth, J = project_with_jacobian(camera, xv[:3], a[0], a[1], a[2], g, full,
-                                               with_jacobian, ground_up_m=up)
-        ok = depth > _MIN_DEPTH_M
-        diff = proj - uv
-        if not ok.all():
-            diff[~ok] = 0.0
-        rw = _apply_lower_cols(la, lb, lc, diff)
-        r_all = np.empty(n2 + len(prior_w))
-        r_all[:n2] = rw.reshape(-1)
-        if full:
-            r_all[n2:] = (xv[3:] - a0) * prior_w
-        if not with_jacobian:
-            return float(r_all @ r_all), r_all, np.empty(0), rw, np.empty(0), ok
-        if not ok.all():
-            J[~ok] = 0.0
-        Jw = _apply_lower_cols(la, lb, lc, J).reshape(-1, P)
-        J_all = Jw
-        if full:
-            J_all = np.empty((n2 + 3, P))
-            J_all[:n2] = Jw
-            J_all[n2:] = prior_J
-        return float(r_all @ r_all), r_all, J_all, rw, Jw, ok
-
-    cost, r_all, J_all, rw, Jpx, ok = evaluate(x, True)
-    lam, iterations, converged = 1e-9, 0, False
-    for iterations in range(1, max_iterations + 1):  # noqa: B007 (iterations is reported)
-        H = J_all.T @ J_all
-        grad = J_all.T @ r_all
-        accepted, step = False, np.zeros(P)
-        for _ in range(12):
-            try:
-                damped = H.copy()
-                damped.flat[:: P + 1] += lam * (H.flat[:: P + 1] + 1e-12)
-                step = -np.asarray(np.linalg.solve(damped, grad), dtype=float)
-            except np.linalg.LinAlgError:
-                lam *= 10.0
-                continue
-            if _small(step, full, tol_m):
-                # converged: take the last (tiny) step without re-evaluating — residuals, chi2
-                # and the information stay those of the previous iterate, a difference of
-                # second order in a step below tol_m (saves one evaluation per solve)
-                x = x + step
-                accepted = True
-                break
-            trial = evaluate(x + step, True)  # near the optimum GN steps are almost always taken
-            if trial[0] <= cost * (1.0 + 1e-12) + 1e-18:
-                x = x + step
-                cost, r_all, J_all, rw, Jpx, ok = trial
-                lam = max(lam * 0.1, 1e-12)
-                accepted = True
-                break
-            lam *= 10.0
-        if not accepted:
-            converged = True  # no descent direction left: at the minimum to machine precision
-            break
-        if _small(step, full, tol_m):
-            converged = True
-            break
+    up_c = np.zeros(len(g)) if up is None else np.ascontiguousarray(up)
+    prior_w2 = prior_w**2
+    N = len(g)
+    info_px, rw, res = np.empty((P, P)), np.empty((N, 2)), np.empty((N, 2))
+    ok = np.empty(N, dtype=np.bool_)
+    # Levenberg-Marquardt, compiled (kernels.lm_pose): damping lam * (diag H + 1e-12) starting at
+    # 1e-9; a step is taken when it does not raise the cost (lam / 10, else lam * 10, up to 12
+    # tries); converged when a step is below tol_m metres and tol_m / 100 rad — that last tiny step
+    # is taken without re-evaluating, so residuals, chi2 and the information stay those of the
+    # previous iterate (a second-order difference; saves one evaluation per solve) — or when no
+    # descent direction is left (at the minimum to machine precision)
+    B, intr, dist, has_dist = _camera_arrays(camera)
+    iterations, converged = lm_pose(
+        B, intr, dist, has_dist, np.ascontiguousarray(g), up_c, np.ascontiguousarray(uv), la, lb, lc, x, a0,
+        prior_w2 if full else np.zeros(3), full, int(max_iterations), float(tol_m), _MIN_DEPTH_M,
+        info_px, rw, res, ok)
     n_used = int(np.count_nonzero(ok))
     chi2 = float(np.sum(rw * rw))
     factor = max(chi2 / max(2 * n_used - P, 1), 1.0)
-    info = Jpx.T @ Jpx
+    info = info_px
     if scale_by_residuals:
         info = info / factor
     if full:
-        info = info + np.diag(np.r_[0.0, 0.0, 0.0, prior_w**2])
-    ev = np.linalg.eigvalsh(info) if np.all(np.isfinite(info)) else np.zeros(1)
-    if n_used < 2 or ev[0] <= 1e-14 * ev[-1]:
+        info = info.copy()
+        info.flat[3 * P + 3:: P + 1] += prior_w2
+    if n_used < 2 or not np.isfinite(info).all():
         raise InputError(f"solve: geometry is degenerate ({n_used} usable correspondences)")
-    cov_full = np.linalg.inv(info)
+    ev, V = np.linalg.eigh(info)
+    if ev[0] <= 1e-14 * ev[-1]:
+        raise InputError(f"solve: geometry is degenerate ({n_used} usable correspondences)")
+    cov_full = (V / ev) @ V.T  # the inverse information, from the same decomposition
     cov_full = 0.5 * (cov_full + cov_full.T)
     a = x[3:] if full else a0
-    proj, _, _ = project_with_jacobian(camera, x[:3], a[0], a[1], a[2], g, jacobian=False,
-                                       ground_up_m=up)
-    res = np.where(ok[:, None], proj - uv, 0.0)
     rms = float(math.sqrt(np.sum(res * res) / max(n_used, 1)))
     return PoseSolution(float(x[0]), float(x[1]), wrap_pi(float(x[2])), wrap_pi(float(a[0])),
                         float(a[1]), float(a[2]), cov_full[:3, :3].copy(), cov_full, res,
                         np.sum(rw * rw, axis=1), ok, rms, chi2, factor, iterations, converged,
                         full)
-
-
-def _small(step: FloatArray, full: bool, tol_m: float) -> bool:
-    """Whether a solve step is below ``tol_m`` metres and ``tol_m / 100`` radians."""
-    metres = np.abs(step[[0, 1, 5]] if full else step[:2])
-    radians = np.abs(step[2:5] if full else step[2:3])
-    return bool(np.all(metres < tol_m) and np.all(radians < 0.01 * tol_m))
 
 
 def attitude_jacobian(
