@@ -66,6 +66,7 @@ class VisionConfig:
     orb_score: str = _f("fast", "how ORB ranks its corners (camera view and map grid): fast (FAST score; measured better localised than OpenCV's default harris) or harris", choices=("harris", "fast"))
     refine_attitude: bool = _f(True, "also solve roll, pitch and height with the AHRS/baro values as Gaussian priors (else: fixed, covariance inflated)")
     scale_by_residuals: bool = _f(True, "scale the fix covariance by the a-posteriori variance factor when above 1")
+    coarser_retry: bool = _f(True, "robust matcher: when a registration finds too few inliers, try once more on a view one grid level (sqrt 2) coarser (multi-scale; costs time only on failing frames)")
     coarse_features: int = _f(300, "strongest camera features in the wide (prior-gated) matching stage before the guided stage", "", min=20, max=20000)
     min_sharpness: float = _f(0.006, "frames below this blur measure that fail are reported FEATURELESS (blurred)", "", min=0.0, max=1.0)
     max_reloc_windows: int = _f(64, "relocalisation: most search windows tiling the search box (the whole map when lost)", "", min=1, max=100000)

@@ -95,7 +95,7 @@ def test_open_loop_with_a_perfect_localiser_has_zero_error_and_searches_from_tru
 def test_closed_loop_propagates_its_own_result_and_holds_it_after_a_failure() -> None:
     cases = _cases()
     stub = _Offset(fail={4})
-    rec = run_protocol(cases, stub.locate, "closed", SIG, prior_sigma_m=2.0)
+    rec = run_protocol(cases, stub.locate, "closed", SIG, prior_sigma_m=2.0, carry="hold")
     # each fix is the previous result + 1 m north: the bias accumulates in closed loop
     assert [r.est_north_m for r in rec[:3]] == pytest.approx([6.0, 7.0, 8.0])
     assert stub.priors[1].north_m == pytest.approx(rec[0].est_north_m)
@@ -106,7 +106,8 @@ def test_closed_loop_propagates_its_own_result_and_holds_it_after_a_failure() ->
     s = summarise_run(rec, "same", "stub", 0.2, "closed")
     assert s.fix_rate == pytest.approx(0.9) and s.slope_mps > 0.0
     capped = _Offset(fail={4})
-    run_protocol(cases, capped.locate, "closed", SIG, prior_sigma_m=2.0, max_prior_sigma_m=5.0)
+    run_protocol(cases, capped.locate, "closed", SIG, prior_sigma_m=2.0, max_prior_sigma_m=5.0,
+                 carry="hold")
     assert math.sqrt(capped.priors[4].covariance_ne[0, 0]) == pytest.approx(5.0)
     # in open loop the same localiser is off by the same amount at every fix (1 m north plus the
     # 4 m flown since the true previous position): nothing accumulates; the miss has no error
@@ -115,6 +116,38 @@ def test_closed_loop_propagates_its_own_result_and_holds_it_after_a_failure() ->
     assert math.isnan(errs[3])
     assert np.nanmin(errs) == pytest.approx(math.hypot(1.0, 4.0))
     assert np.nanmax(errs) == pytest.approx(math.hypot(1.0, 4.0))
+
+
+def test_closed_loop_carries_its_estimate_by_airspeed_and_heading_through_a_miss() -> None:
+    # the AHRS says east at 20 m/s, but the air mass moves 3 m/s north (the truth flies
+    # north-east): dead reckoning without wind leaves 3 m/s of drift, not the 20 m/s of holding
+    cases = [FrameCase(**{**{f: getattr(c, f) for f in c.__dataclass_fields__},
+                          "true_north_m": 5.0 + 3.0 * c.t_s}) for c in _cases()]
+    perfect = _Truthful(cases)
+    rec = run_protocol(cases, perfect.locate, "closed", SIG, prior_sigma_m=2.0,
+                       carry_sigma_mps=5.0)
+    for k, p in enumerate(perfect.priors, start=1):  # previous truth + 4 m east, no wind
+        assert (p.north_m, p.east_m) == pytest.approx(
+            (cases[k - 1].true_north_m, cases[k - 1].true_east_m + 4.0))
+        # the sigma grows with the unknown wind (5 m/s), not with the airspeed
+        assert math.sqrt(p.covariance_ne[0, 0]) == pytest.approx(math.hypot(2.0, 1.0))
+    assert all(r.error_m == pytest.approx(0.0, abs=1e-12) for r in rec)
+
+    class _FailAfter(_Truthful):
+        def locate(self, frame: CameraFrame, prior: LocalizerPrior) -> VisionFix | NoFix:
+            if frame.frame_index >= 5:
+                self.priors.append(prior)
+                return NoFix(frame.t_s, NoFixReason.TOO_FEW_INLIERS)
+            return super().locate(frame, prior)
+
+    carried = run_protocol(cases, _FailAfter(cases).locate, "closed", SIG, carry_sigma_mps=5.0)
+    held = run_protocol(cases, _FailAfter(cases).locate, "closed", SIG, carry="hold")
+    for r_c, r_h in zip(carried[4:], held[4:], strict=True):
+        dt = r_c.t_s - cases[4].t_s
+        assert r_c.error_m == pytest.approx(3.0 * dt)  # only the wind's drift
+        assert r_h.error_m == pytest.approx(math.hypot(3.0 * dt, 20.0 * dt))
+    with pytest.raises(InputError, match="carry"):
+        run_protocol(cases, perfect.locate, "closed", SIG, carry="wind")
 
 
 def test_fix_rate_counts_rejections_on_eligible_frames_only() -> None:

@@ -229,6 +229,30 @@ def test_heavily_blurred_frame_is_featureless(world: dict) -> None:
     assert isinstance(out, NoFix) and out.reason == NoFixReason.FEATURELESS, out
 
 
+def test_coarser_view_retry_recovers_a_frame_whose_fine_texture_is_gone(world: dict) -> None:
+    # a 4 px blur leaves too few inliers at the prior's grid level; one level (sqrt 2) coarser
+    # the ground texture still matches (seeded scene: shot 8 of the module's world)
+    import dataclasses
+
+    from fusion.config import VisionConfig
+
+    s = world["shots"][8]
+    frame = CameraFrame(0.0, cv2.GaussianBlur(s.image, (0, 0), 4.0))
+    prior = _prior(s, np.random.default_rng(1))
+    off = RobustLocalizer(world["map"], world["camera"],
+                          dataclasses.replace(VisionConfig(), coarser_retry=False))
+    miss = off.locate(frame, prior)
+    assert isinstance(miss, NoFix) and miss.reason == NoFixReason.TOO_FEW_INLIERS, miss
+    assert "coarser" not in miss.detail
+    fix = world["loc"].locate(frame, prior)
+    assert isinstance(fix, VisionFix), fix
+    assert math.hypot(*_error(fix, s)[:2]) < 3.0 and _nees(fix, s) < CHI2_3_3SIGMA
+    # when the coarser view fails too, the reason keeps both attempts' details
+    flat = CameraFrame(0.0, cv2.GaussianBlur(s.image, (0, 0), 7.0))
+    both = world["loc"].locate(flat, prior)
+    assert isinstance(both, NoFix) and "on a coarser view" in both.detail, both
+
+
 def test_wrong_size_or_type_of_image_is_unreadable(world: dict) -> None:
     s = world["shots"][0]
     prior = _prior(s, np.random.default_rng(1))

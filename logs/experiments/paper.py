@@ -17,16 +17,24 @@ Here, on a simulated flight (:func:`logs.sim.simulate.plan_simulation`; frames r
   it would after a GPS loss (identical sensor data for both loops, as in the paper).
 - **Steps** every ``step_s`` (0.2 s: 125 steps, 1.0 s: 25 steps over the same frames).
 - **Prior of step k** (:func:`run_protocol`): position = the *anchor*, i.e. the true position at
-  step k-1 (open loop) or the loop's own latest estimate (closed loop); the paper does no dead
-  reckoning, so neither do we. Its sigma is ``hypot(anchor sigma, tas * (t_k - t_anchor))`` — the
-  distance the aircraft can have flown since, from the measured airspeed — with anchor sigma
-  ``prior_sigma_m`` for truth and the fix's own ``eph_m`` (at least ``prior_sigma_m``) for an
-  estimate, capped at ``max_prior_sigma_m`` (50 m: a ~150 m search radius; wider searches
-  after long runs of misses only cost time and memory). Attitude and height: the simulated AHRS
-  and baro at the capture time (never the truth), sigmas from the config's ``sensors``.
-- **A failed registration** in closed loop keeps the anchor (the loop has nothing better: the
-  position is held and the search widens with the time since the last fix); in open loop it has no
-  estimate. Both count as misses in the fix rate when the frame is eligible.
+  step k-1 (open loop) or the loop's own latest estimate (closed loop). Open loop: its sigma is
+  ``hypot(anchor sigma, tas * (t_k - t_anchor))`` — the distance the aircraft can have flown
+  since, from the measured airspeed — with anchor sigma ``prior_sigma_m`` for truth.
+- **Closed loop, ``carry``** — how the loop's own estimate is brought to the next step. The paper:
+  "the input to the system will depend on the measurement taken by on board sensor as well as the
+  location at the previous time step"; its inputs include airspeed and heading. ``airspeed``
+  (default) moves the anchor by the measured airspeed along the AHRS yaw and pitch (trapezoid
+  between consecutive steps; no wind: the localiser alone has no wind estimate), and the sigma
+  grows as ``hypot(anchor sigma, w * (t_k - t_anchor))`` with ``w`` = the config's
+  ``filter.initial_wind_sigma_mps`` (the unknown wind; 5 m/s by default). ``hold`` (session 1-3's
+  protocol) keeps the anchor where the last result was and grows the sigma with the full airspeed.
+  Anchor sigma: the fix's own ``eph_m`` (at least ``prior_sigma_m``); the sigma is capped at
+  ``max_prior_sigma_m`` (50 m: a ~150 m search radius; wider searches after long runs of misses
+  only cost time and memory). Attitude and height: the simulated AHRS and baro at the capture
+  time (never the truth), sigmas from the config's ``sensors``.
+- **A failed registration** in closed loop keeps the anchor (carried on by dead reckoning with
+  ``airspeed``, held with ``hold``) and the search widens with the time since the last fix; in
+  open loop it has no estimate. Both count as misses in the fix rate when the frame is eligible.
 - **Scores**: open loop over the fixes (error of each fix); closed loop over every step (the held
   position counts), plus the least-squares slope of the error against time. Fix rate with the
   denominator from truth (frames with >= 80 % of the true footprint on valid imagery). Time per
@@ -74,6 +82,7 @@ from logs.experiments._common import (
 from logs.sim.scenario import APPEARANCE_LEVELS, REPO_ROOT, ScenarioSpec
 
 LOOPS = ("open", "closed")
+CARRIES = ("airspeed", "hold")
 MATCHERS = ("robust", "paper")
 BEGIN = "<!-- experiment:paper:begin -->"
 END = "<!-- experiment:paper:end -->"
@@ -171,18 +180,32 @@ class StepRecord:
     wall_ms: float
 
 
+def _dr_velocity_ne(c: FrameCase) -> tuple[float, float]:
+    """Ground velocity (m/s north, east) from the measured airspeed along the AHRS yaw and pitch,
+    no wind."""
+    v = c.tas_mps * math.cos(c.pitch_rad)
+    return v * math.cos(c.yaw_rad), v * math.sin(c.yaw_rad)
+
+
 def run_protocol(cases: Sequence[FrameCase], locate: Locate, loop: str,
                  sensor_sigmas: tuple[float, float, float, float],
                  prior_sigma_m: float = 2.0,
-                 max_prior_sigma_m: float = 50.0) -> tuple[StepRecord, ...]:
+                 max_prior_sigma_m: float = 50.0, carry: str = "airspeed",
+                 carry_sigma_mps: float = 5.0) -> tuple[StepRecord, ...]:
     """Step through ``cases`` (``cases[0]`` is the known start) in ``loop`` ("open" / "closed").
 
     ``sensor_sigmas`` = (roll rad, pitch rad, yaw rad, height m) for the prior's ``sigma_*``;
-    the prior's position sigma is capped at ``max_prior_sigma_m``.
+    the prior's position sigma is capped at ``max_prior_sigma_m``. ``carry`` ("airspeed" /
+    "hold") and ``carry_sigma_mps`` (the sigma growth of an airspeed-carried anchor, m/s): how the
+    closed loop brings its estimate to the next step (module docstring; open loop ignores them).
     Returns one record per step ``k = 1..len(cases)-1`` (see the module docstring).
     """
     if loop not in LOOPS:
         raise InputError(f"loop {loop!r} is not one of {', '.join(LOOPS)}")
+    if carry not in CARRIES:
+        raise InputError(f"carry {carry!r} is not one of {', '.join(CARRIES)}")
+    if not (math.isfinite(carry_sigma_mps) and carry_sigma_mps >= 0.0):
+        raise InputError(f"carry sigma {carry_sigma_mps} m/s must be finite and >= 0")
     if len(cases) < 2:
         raise InputError("run_protocol: need a start frame and at least one step")
     if not 0.0 < prior_sigma_m <= max_prior_sigma_m:
@@ -196,8 +219,15 @@ def run_protocol(cases: Sequence[FrameCase], locate: Locate, loop: str,
         if loop == "open":
             p = cases[k - 1]
             anchor = (p.true_north_m, p.true_east_m, prior_sigma_m, p.t_s)
+        elif carry == "airspeed":  # dead-reckon the anchor from the previous step to this one
+            p = cases[k - 1]
+            (vn0, ve0), (vn1, ve1) = _dr_velocity_ne(p), _dr_velocity_ne(c)
+            dt = c.t_s - p.t_s
+            anchor = (anchor[0] + 0.5 * (vn0 + vn1) * dt, anchor[1] + 0.5 * (ve0 + ve1) * dt,
+                      anchor[2], anchor[3])
         an, ae, asig, at = anchor
-        sigma = min(math.hypot(asig, c.tas_mps * (c.t_s - at)), max_prior_sigma_m)
+        growth = carry_sigma_mps if loop == "closed" and carry == "airspeed" else c.tas_mps
+        sigma = min(math.hypot(asig, growth * (c.t_s - at)), max_prior_sigma_m)
         prior = prior_for(c, an, ae, sigma, *sensor_sigmas)
         result, cpu_ms, wall_ms = timed_locate(locate, c.frame, prior)
         fixed = isinstance(result, VisionFix)
@@ -298,8 +328,10 @@ def paper_experiment(spec: ScenarioSpec, config: FbnavConfig,
                      matchers: Sequence[str] = MATCHERS, steps_s: Sequence[float] = (0.2, 1.0),
                      duration_s: float = 25.0, before_s: float = 116.0,
                      prior_sigma_m: float = 2.0, max_prior_sigma_m: float = 50.0,
-                     progress: Callable[[str], None] | None = None) -> PaperResult:
-    """Run the paper's protocol on ``spec`` (module docstring); deterministic for given inputs."""
+                     progress: Callable[[str], None] | None = None,
+                     carry: str = "airspeed") -> PaperResult:
+    """Run the paper's protocol on ``spec`` (module docstring); deterministic for given inputs.
+    The airspeed carry's sigma growth is ``config.filter.initial_wind_sigma_mps``."""
     from logs.sim.simulate import plan_simulation
 
     bad = [lv for lv in levels if lv not in APPEARANCE_LEVELS]
@@ -325,7 +357,8 @@ def paper_experiment(spec: ScenarioSpec, config: FbnavConfig,
             sub = cases[::stride]
             for m, locate in locators[st].items():
                 for loop in LOOPS:
-                    rec = run_protocol(sub, locate, loop, sig, prior_sigma_m, max_prior_sigma_m)
+                    rec = run_protocol(sub, locate, loop, sig, prior_sigma_m, max_prior_sigma_m,
+                                       carry, config.filter.initial_wind_sigma_mps)
                     records[(level, m, float(st), loop)] = rec
                     runs.append(summarise_run(rec, level, m, st, loop))
                     if progress is not None:
@@ -481,6 +514,9 @@ def add_parser(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None
                    help="sigma of a known (true) position, m (default 2)")
     p.add_argument("--max-prior-sigma", type=float, default=50.0,
                    help="cap of the search prior's sigma after misses, m (default 50)")
+    p.add_argument("--carry", choices=CARRIES, default="airspeed",
+                   help="closed loop: carry the last estimate to the next step by the measured "
+                   "airspeed and heading (default) or hold it (the protocol of sessions 1-3)")
     p.add_argument("--config", help="run configuration TOML")
     p.add_argument("--json", help="write every run summary and step record as JSON here")
     p.add_argument("--png", help="write the error-vs-time figure here")
@@ -499,14 +535,16 @@ def run(args: argparse.Namespace) -> int:
         spec = dataclasses.replace(spec, seed=args.seed)
     result = paper_experiment(spec, config, args.levels, args.matchers, args.steps,
                               args.duration, args.before, args.prior_sigma,
-                              args.max_prior_sigma, progress=lambda line: print(line, flush=True))
+                              args.max_prior_sigma, progress=lambda line: print(line, flush=True),
+                              carry=args.carry)
     command = " ".join([
         f"fbnav experiment paper --scenario {args.scenario}"
         + (f" --seed {args.seed}" if args.seed is not None else ""),
         f"--levels {' '.join(args.levels)}",
         f"--matchers {' '.join(args.matchers)}", f"--steps {' '.join(f'{x:g}' for x in args.steps)}",
         f"--duration {args.duration:g} --before {args.before:g}",
-        f"--prior-sigma {args.prior_sigma:g} --max-prior-sigma {args.max_prior_sigma:g}"]
+        f"--prior-sigma {args.prior_sigma:g} --max-prior-sigma {args.max_prior_sigma:g}",
+        f"--carry {args.carry}"]
         + ([f"--config {args.config}"] if args.config else []))
     text = results_markdown(result, command)
     print()

@@ -323,8 +323,8 @@ class RobustLocalizer:
         if timing is not None:
             t3 = time.thread_time()
             timing["footprint"] = timing.get("footprint", 0.0) + (t1 - t) * 1e3
-            timing["rectify"] = (t2 - t1) * 1e3
-            timing["detect"] = (t3 - t2) * 1e3
+            timing["rectify"] = timing.get("rectify", 0.0) + (t2 - t1) * 1e3
+            timing["detect"] = timing.get("detect", 0.0) + (t3 - t2) * 1e3
         if len(feats) < self.min_keypoints:
             raise _Reject(NoFixReason.FEATURELESS, f"{len(feats)} keypoints in the camera view "
                           f"(need {self.min_keypoints})")
@@ -334,12 +334,31 @@ class RobustLocalizer:
 
     def _register(self, gray: NDArray[np.uint8], prior: LocalizerPrior, t_s: float,
                   wide: bool = False) -> VisionFix:
-        cfg, timing = self.config, {}
+        """Register at the prior's view level; with ``coarser_retry``, a frame that finds too
+        few inliers is registered once more on a view one grid level (sqrt 2) coarser (the
+        multi-scale fallback: fine texture lost to appearance change often survives at a
+        coarser scale). The retry's stage times are added to the first attempt's."""
         t = time.thread_time()
         overlap = self._check_coverage(prior, strict=not wide)
-        timing["footprint"] = _lap(t)  # coverage check + footprint (+ the view's, below)
+        timing = {"footprint": _lap(t)}  # coverage check + footprint (+ the view's, below)
         try:
-            v = self._view(gray, prior, 0, timing)
+            return self._register_at(gray, prior, t_s, overlap, 0, timing)
+        except _Reject as rej:
+            if wide or not self.config.coarser_retry or rej.reason != NoFixReason.TOO_FEW_INLIERS:
+                raise
+            first = rej
+        try:
+            return self._register_at(gray, prior, t_s, overlap, 1, timing)
+        except _Reject as rej:
+            raise _Reject(first.reason, f"{first.detail}; on a coarser view: {rej.detail}",
+                          **first.quality) from None
+
+    def _register_at(self, gray: NDArray[np.uint8], prior: LocalizerPrior, t_s: float,
+                     overlap: float, coarsen: int, timing: dict[str, float]) -> VisionFix:
+        """One registration on the view ``coarsen`` grid levels coarser than the prior's."""
+        cfg = self.config
+        try:
+            v = self._view(gray, prior, coarsen, timing)
         except _Reject as rej:
             raise _Reject(rej.reason, rej.detail, valid_overlap=overlap) from None
         m = SearchMargins.of(prior, cfg.search_sigma)
@@ -348,13 +367,13 @@ class RobustLocalizer:
         t = time.thread_time()
         map_f = v.grid.features_in_box(float(v.ne[:, 0].min()) - r, float(v.ne[:, 0].max()) + r,
                                        float(v.ne[:, 1].min()) - r, float(v.ne[:, 1].max()) + r)
-        timing["map"] = _lap(t)
+        timing["map"] = timing.get("map", 0.0) + _lap(t)
         if len(map_f) < self.min_keypoints:
             raise _Reject(NoFixReason.FEATURELESS, f"{len(map_f)} map keypoints in the search "
                           "region", valid_overlap=overlap)
-        t = time.thread_time()
+        t, msac0 = time.thread_time(), timing.get("msac", 0.0)
         matches, sim, inl0 = self._match(prior, t_s, v, radius, map_f, m, overlap, timing)
-        timing["match"] = _lap(t) - timing.get("msac", 0.0)
+        timing["match"] = timing.get("match", 0.0) + _lap(t) - (timing.get("msac", 0.0) - msac0)
         return self._solve(prior, t_s, v, map_f, matches, sim, inl0, overlap, m, timing)
 
     def _match(self, prior: LocalizerPrior, t_s: float, v: _View, radius: FloatArray,
@@ -417,7 +436,7 @@ class RobustLocalizer:
                 break
             inl = new
         assert sol is not None
-        timing["solve"] = _lap(t)
+        timing["solve"] = timing.get("solve", 0.0) + _lap(t)
         n_in = int(np.count_nonzero(inl))
         quality: dict[str, Any] = dict(inliers=n_in, matches=n_match, inlier_ratio=n_in / n_match,
                                        reprojection_rms_px=sol.rms_px, valid_overlap=overlap)
