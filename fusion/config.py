@@ -100,8 +100,11 @@ class FilterConfig:
     reset_after_rejected_s: float = _f(5.0, "reset to vision after this long of consistently rejected fixes", "s", min=0.5, max=600.0)
     lost_eph_m: float = _f(200.0, "mode LOST (and relocalisation) above this eph", "m", min=1.0, max=100000.0)
     dead_reckoning_after_s: float = _f(3.0, "mode DEAD_RECKONING when no fix was fused for this long", "s", min=0.1, max=600.0)
-    input_correlation_s: float = _f(1.0, "correlation time of the airspeed and AHRS yaw input errors not in the heading-bias state (process noise 2 sigma^2 tau per second; docs/fusion.md)", "s", min=0.01, max=60.0)
-    vision_fix_correlation_s: float = _f(0.0, "correlation time of vision fix errors (overlapping frames, shared attitude error): a fix dt after the previous one has its covariance scaled by coth(dt / 2 tau); 0: fixes independent (docs/fusion.md)", "s", min=0.0, max=600.0)
+    input_correlation_s: float = _f(0.1, "correlation time of the airspeed and AHRS yaw input errors not in the heading-bias state (process noise 2 sigma^2 tau per second; docs/fusion.md)", "s", min=0.01, max=60.0)
+    vision_fix_correlation_s: float = _f(0.4, "correlation time of vision fix errors (overlapping frames, shared attitude error): a fix dt after the previous one has its covariance scaled by coth(dt / 2 tau); 0: fixes independent (docs/fusion.md)", "s", min=0.0, max=600.0)
+    adaptive_fix_noise: bool = _f(True, "scale each vision fix's covariance by the covariance-matching estimate from the last fused fixes' innovations (inflate only; fusion/adaptive.py, docs/fusion.md)")
+    adaptive_fix_window: int = _f(50, "fused vision fixes in the adaptive scale's window", "", min=2, max=100000)
+    adaptive_fix_max_scale: float = _f(10.0, "largest adaptive scale of a vision fix's covariance", "", min=1.0, max=1000.0)
 
 
 @dataclass(frozen=True, slots=True)

@@ -30,8 +30,10 @@ STATE_NAMES = (
     "airspeed_scale",
 )
 
-INPUT_CORRELATION_S = 1.0
-"""Correlation time τ of the airspeed and yaw input errors (seconds), see :mod:`fusion.ekf`."""
+INPUT_CORRELATION_S = 0.1
+"""Correlation time τ of the airspeed and yaw input errors (seconds), see :mod:`fusion.ekf`: the
+default of ``config.filter.input_correlation_s`` (the navigator and the smoother pass the
+configured value)."""
 
 MIN_VARIANCE = np.array([1e-6, 1e-6, 1e-8, 1e-8, 1e-12, 1e-12])
 """Per-state variance floor of the covariance repair (m², m², (m/s)², (m/s)², rad², 1)."""

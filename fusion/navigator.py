@@ -63,6 +63,7 @@ from dataclasses import dataclass, replace
 
 import numpy as np
 
+from fusion.adaptive import FixNoiseScale
 from fusion.config import FbnavConfig
 from fusion.ekf import (
     IX_BIAS,
@@ -275,6 +276,10 @@ class Navigator:
         self._last_gps_velocity_s = -math.inf
         self._last_vision_yaw_s = -math.inf
         self._last_vision_fix_s = -math.inf
+        f = config.filter
+        self._fix_scale = FixNoiseScale(f.adaptive_fix_window, f.adaptive_fix_max_scale,
+                                        min(10, f.adaptive_fix_window)) \
+            if f.adaptive_fix_noise else None
         self._main: _Track | None = None
         self._shadow: _Track | None = None
         self._diagnostics: deque[UpdateDiagnostics] = deque(maxlen=DIAGNOSTICS_QUEUE)
@@ -469,10 +474,14 @@ class Navigator:
         if tau_fix > 0.0:
             fix_inflation = correlated_inflation(t_fuse - self._last_vision_fix_s, tau_fix)
             self._last_vision_fix_s = t_fuse
-        model = vision_fix_measurement(result, att.yaw_rad, yaw_var, fix_inflation)
+        scale = 1.0 if self._fix_scale is None else self._fix_scale.scale
+        model = vision_fix_measurement(result, att.yaw_rad, yaw_var, fix_inflation * scale)
         if t_fuse != model.t_s:
             model = replace(model, t_s=t_fuse)
-        self._diagnostics.extend(self._main.fuse(model))
+        records = self._main.fuse(model)
+        if self._fix_scale is not None:
+            self._fix_scale.add(records[0], scale)
+        self._diagnostics.extend(records)
         if self._shadow is not None:
             self._shadow.fuse(model)
 

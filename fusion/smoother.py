@@ -211,7 +211,8 @@ class FixedLagSmootherNavigator:
         self.kernel = config.smoother.robust_kernel
         self.last_localizer_result: VisionFix | NoFix | None = None
         self.dropped_measurements = 0
-        self._noise = ProcessNoise.from_config(config.sensors)
+        self._tau_s = config.filter.input_correlation_s
+        self._noise = ProcessNoise.from_config(config.sensors, self._tau_s)
         self._inputs = InputLog(self._noise)
         self._last_t = dict.fromkeys(("attitude", "air data", "GPS", "frame"), -math.inf)
         self._gps_ok = False
@@ -429,7 +430,7 @@ class FixedLagSmootherNavigator:
         self._measure(_Measurement(sample.t_s, SOURCE_GPS, model.z, model.R))
         held = self._inputs.held_at(sample.t_s)
         if self.fuse_gps_velocity and sample.vel_n_mps is not None and held.u is not None:
-            inflation = correlated_inflation(sample.t_s - self._last_gps_velocity_s)
+            inflation = correlated_inflation(sample.t_s - self._last_gps_velocity_s, self._tau_s)
             velocity = gps_velocity_measurement(
                 sample, inflation * input_velocity_covariance(held.u, self.config.sensors)
             )
@@ -463,7 +464,7 @@ class FixedLagSmootherNavigator:
             raise InputError(f"vision fix at t={fix.t_s} s: no attitude sample at or before it")
         yaw_var = 0.0
         if fix.yaw_rad is not None:
-            inflation = correlated_inflation(fix.t_s - self._last_vision_yaw_s)
+            inflation = correlated_inflation(fix.t_s - self._last_vision_yaw_s, self._tau_s)
             yaw_var = inflation * math.radians(self.config.sensors.yaw_sigma_deg) ** 2
             self._last_vision_yaw_s = fix.t_s
         model = vision_fix_measurement(fix, att.yaw_rad, yaw_var)

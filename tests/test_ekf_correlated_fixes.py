@@ -84,7 +84,8 @@ def test_navigator_applies_the_configured_fix_correlation_to_consecutive_fixes()
     flight = racetrack(seed=21, duration_s=30.0, frame_hz=5.0)
     records = {}
     for name, tau in (("independent", 0.0), ("correlated", 0.4)):
-        cfg = override(matched(), "filter.vision_fix_correlation_s", tau)
+        cfg = override(override(matched(), "filter.vision_fix_correlation_s", tau),
+                       "filter.adaptive_fix_noise", False)  # the correlation model alone
         nav = Navigator(cfg, LTP, FakeLocalizer(flight.truth, seed=21, sigma_m=2.0), GROUND_M)
         fly(nav, flight, gps_until_s=10.0)
         records[name] = [d for d in nav.diagnostics() if d.source == "vision"]

@@ -35,12 +35,22 @@ from fusion.smoother_factors import (
     process_factor,
 )
 from fusion.types import AirDataSample, AttitudeSample, CameraFrame, GpsSample, NavMode, VisionFix
-from tests.test_navigator import ALT_M, GROUND_M, IMAGE, LTP, FakeLocalizer, Flight, fly, racetrack
+from tests.test_navigator import (
+    ALT_M,
+    GROUND_M,
+    IMAGE,
+    LTP,
+    FakeLocalizer,
+    Flight,
+    fly,
+    matched,
+    racetrack,
+)
 
-NOISE = ProcessNoise.from_config(SensorConfig())
-#: the default configuration without gust noise: this module's flights have a constant wind
-#: (tests.test_navigator.MATCHED)
-CONSTANT_WIND = override(FbnavConfig(), "sensors.turbulence_intensity", 0.0)
+#: the noise model that matches this module's flights (tests.test_navigator.MATCHED: AHRS yaw and
+#: airspeed errors Gauss-Markov with tau = 1 s, a constant wind without gusts)
+CONSTANT_WIND = matched()
+NOISE = ProcessNoise.from_config(SensorConfig(), CONSTANT_WIND.filter.input_correlation_s)
 
 
 def make_smoother(
