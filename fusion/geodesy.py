@@ -8,7 +8,9 @@ the frame is AMSL too). ``down = -(alt_amsl_m - h0_m)`` for points near the orig
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
+from functools import lru_cache
 
 import numpy as np
 import pymap3d
@@ -48,9 +50,67 @@ class LocalTangentPlane:
     def geodetic_from_ned(
         self, north_m: ArrayLike, east_m: ArrayLike, down_m: ArrayLike | None = None
     ) -> tuple[FloatArray, FloatArray, FloatArray]:
-        """``(lat_deg, lon_deg, alt_m)`` of local NED points; ``down_m`` defaults to 0 (the ground)."""
+        """``(lat_deg, lon_deg, alt_m)`` of local NED points; ``down_m`` defaults to 0 (the ground).
+
+        Arrays go through ``pymap3d.ned2geodetic``. A single point within
+        :data:`FAST_INVERSE_RANGE_M` of the origin is found faster (pymap3d's ECEF-to-geodetic step
+        costs ~0.25 ms a scalar call): by inverting pymap3d's own forward conversion
+        :meth:`ned_from_geodetic` with a fixed-Jacobian Newton iteration, to
+        :data:`FAST_INVERSE_TOL_M` in the forward map (else the pymap3d call decides).
+        """
         n = np.asarray(north_m, dtype=float)
         e = np.asarray(east_m, dtype=float)
         d = np.zeros_like(n) if down_m is None else np.asarray(down_m, dtype=float)
+        if n.ndim == 0 and e.ndim == 0 and d.ndim == 0:
+            got = self._inverse_scalar(float(n), float(e), float(d))
+            if got is not None:
+                return got
         lat, lon, alt = pymap3d.ned2geodetic(n, e, d, self.lat0_deg, self.lon0_deg, self.h0_m)
         return np.asarray(lat, dtype=float), np.asarray(lon, dtype=float), np.asarray(alt, dtype=float)
+
+    def _inverse_scalar(self, n: float, e: float, d: float
+                        ) -> tuple[FloatArray, FloatArray, FloatArray] | None:
+        """Newton inverse of the forward conversion for one point (None: not applicable)."""
+        if not (math.isfinite(n) and math.isfinite(e) and math.isfinite(d)):
+            return None
+        if math.hypot(n, e, d) > FAST_INVERSE_RANGE_M:
+            return None
+        j_inv = _forward_jacobian_inverse(self.lat0_deg, self.lon0_deg, self.h0_m)
+        target = np.array([n, e, d])
+        x = np.array([self.lat0_deg, self.lon0_deg, self.h0_m]) + j_inv @ target
+        for _ in range(4):
+            fn, fe, fd = pymap3d.geodetic2ned(x[0], x[1], x[2], self.lat0_deg, self.lon0_deg,
+                                              self.h0_m)
+            r = target - np.array([float(fn), float(fe), float(fd)])
+            if abs(r[0]) < FAST_INVERSE_TOL_M and abs(r[1]) < FAST_INVERSE_TOL_M \
+                    and abs(r[2]) < FAST_INVERSE_TOL_M:
+                return np.asarray(x[0]), np.asarray(x[1]), np.asarray(x[2])
+            x = x + j_inv @ r
+        return None
+
+
+FAST_INVERSE_RANGE_M = 50_000.0
+"""Single points closer than this to the origin use the Newton inverse (it converges at a rate of
+about range / Earth radius per iteration: 3 iterations to 1e-6 m at 50 km)."""
+FAST_INVERSE_TOL_M = 1e-6
+"""Forward-conversion residual (m, each NED axis) at which the Newton inverse stops."""
+
+
+@lru_cache(maxsize=32)
+def _forward_jacobian_inverse(lat0_deg: float, lon0_deg: float, h0_m: float) -> FloatArray:
+    """Inverse of d(north, east, down) / d(lat_deg, lon_deg, alt_m) at the origin, by central
+    differences of pymap3d's forward conversion (only the iteration's preconditioner: the
+    answer's accuracy comes from the forward conversion itself)."""
+    steps = np.array([1e-5, 1e-5, 1.0])
+    J = np.empty((3, 3))
+    for k in range(3):
+        dx = np.zeros(3)
+        dx[k] = steps[k]
+        plus = pymap3d.geodetic2ned(lat0_deg + dx[0], lon0_deg + dx[1], h0_m + dx[2], lat0_deg,
+                                    lon0_deg, h0_m)
+        minus = pymap3d.geodetic2ned(lat0_deg - dx[0], lon0_deg - dx[1], h0_m - dx[2], lat0_deg,
+                                     lon0_deg, h0_m)
+        J[:, k] = (np.array(plus, dtype=float) - np.array(minus, dtype=float)) / (2.0 * steps[k])
+    out = np.linalg.inv(J)
+    out.setflags(write=False)
+    return out

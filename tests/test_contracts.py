@@ -109,6 +109,25 @@ def test_local_tangent_plane_round_trip_and_scale() -> None:
         LocalTangentPlane(math.nan, 0.0)
 
 
+@pytest.mark.parametrize("origin", [(60.4, 22.46, 30.0), (-33.9, 151.2, 5.0), (78.2, 15.6, 400.0)])
+def test_scalar_inverse_equals_pymap3d_and_far_points_fall_back(origin) -> None:  # type: ignore[no-untyped-def]
+    import pymap3d
+
+    ltp = LocalTangentPlane(*origin)
+    rng = np.random.default_rng(8)
+    for n, e, d in [(0.0, 0.0, 0.0), *rng.uniform([-3e4, -3e4, -800.0], [3e4, 3e4, 50.0], (40, 3)),
+                    (2e5, -1e5, -300.0)]:  # the last one is beyond the fast range
+        lat, lon, alt = ltp.geodetic_from_ned(float(n), float(e), float(d))
+        ref = pymap3d.ned2geodetic(n, e, d, *origin)
+        back = ltp.ned_from_geodetic(lat, lon, alt)
+        assert np.abs(np.array(back, dtype=float) - [n, e, d]).max() < 2e-6  # metres
+        assert abs(float(lat) - ref[0]) < 1e-10 and abs(float(lon) - ref[1]) < 1e-10  # deg
+        assert abs(float(alt) - ref[2]) < 1e-5
+        assert np.ndim(lat) == 0
+    lat, _, _ = ltp.geodetic_from_ned(math.nan, 0.0)  # non-finite: pymap3d's own answer (NaN)
+    assert math.isnan(float(lat))
+
+
 # ----------------------------------------------------------------------------- kinematics
 def test_tas_eas_isa() -> None:
     assert air_density_kg_m3(0.0) == pytest.approx(1.225)
