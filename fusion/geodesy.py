@@ -53,10 +53,10 @@ class LocalTangentPlane:
         """``(lat_deg, lon_deg, alt_m)`` of local NED points; ``down_m`` defaults to 0 (the ground).
 
         Arrays go through ``pymap3d.ned2geodetic``. A single point within
-        :data:`FAST_INVERSE_RANGE_M` of the origin is found faster (pymap3d's ECEF-to-geodetic step
-        costs ~0.25 ms a scalar call): by inverting pymap3d's own forward conversion
-        :meth:`ned_from_geodetic` with a fixed-Jacobian Newton iteration, to
-        :data:`FAST_INVERSE_TOL_M` in the forward map (else the pymap3d call decides).
+        :data:`FAST_INVERSE_RANGE_M` of the origin is found faster by inverting pymap3d's own
+        forward conversion :meth:`ned_from_geodetic` with a fixed-Jacobian Newton iteration, to
+        :data:`FAST_INVERSE_TOL_M` in the forward map (else the pymap3d call decides); a scalar
+        ``ned2geodetic`` costs ~0.18 ms of CPU, the inverse ~0.045 ms (load 5).
         """
         n = np.asarray(north_m, dtype=float)
         e = np.asarray(east_m, dtype=float)
