@@ -398,7 +398,9 @@ def results_markdown(result: PaperResult, command: str) -> str:
         f"(frames {w.first}–{w.last}; {100 * w.usable_share:.0f} % of its frames have >= 80 % of "
         f"the true footprint on valid imagery, worst frame {100 * w.min_valid:.0f} %), GPS denied "
         "from the window start. Open loop: each step searches from the true previous position; "
-        "closed loop: from its own previous result (held after a failed registration). Open-loop "
+        "closed loop: from its own previous result, carried to the step's time as `--carry` says "
+        "(airspeed: by the measured airspeed and heading, no wind; hold: held), also through a "
+        "failed registration. Open-loop "
         "errors are over the fixes, closed-loop errors over every step. **All numbers simulated**; "
         "the paper's are from a real flight with a real camera.", "",
         "```bash", command, "```", "", markdown_table(head, rows), ""]
