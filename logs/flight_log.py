@@ -13,12 +13,13 @@ simulate accept ``.tlog`` and ``.bin`` alike.
 
 from __future__ import annotations
 
+import dataclasses
 from collections import Counter
-from collections.abc import Iterable, Mapping, Sequence
+from collections.abc import Iterable, Iterator, Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from types import MappingProxyType
-from typing import Any
+from typing import Any, TypeVar, overload
 
 import numpy as np
 
@@ -145,6 +146,114 @@ class TelemetryLog:
 
 FlightLog = TelemetryLog
 """The flight-log type (one name for every reader's result)."""
+
+
+S = TypeVar("S")
+_INT64 = (-(2**63), 2**63 - 1)
+_BLOCK = 1024
+
+
+class SampleColumns(Sequence[S]):
+    """One stream's samples held column by column, rebuilt as sample objects when read.
+
+    A frozen sample dataclass costs ~250 bytes with its float objects; a column costs 8 bytes a
+    value, so an hour of 20 Hz attitude is 4 MB here instead of ~20 MB. Reading a tlog also
+    leaves the samples' float objects scattered over the parser's memory, which the interpreter
+    then cannot give back; once the objects are dropped for columns it can (measured on an hour
+    of telemetry: RSS after the read +133 MB with the objects, +50 MB with columns).
+
+    Exact: a column is float64 only when every value is a Python ``float`` (or ``None``, kept in
+    a mask), int64 only when every value is a Python ``int`` in range (``bool`` is not), else the
+    values are kept as they are; so every rebuilt sample equals the original, field types
+    included (a JSON record of it is byte-identical). Samples are rebuilt through their class
+    (validation included) on every access, in blocks of 1024 when iterating.
+    """
+
+    __slots__ = ("_cls", "_columns", "_n")
+
+    def __init__(self, samples: Sequence[S]) -> None:
+        self._n = len(samples)
+        self._cls: Any = type(samples[0]) if samples else None
+        self._columns: list[tuple[Any, Any]] = []
+        if not samples:
+            return
+        if any(type(s) is not self._cls for s in samples):
+            raise TypeError("SampleColumns: samples of one class only")
+        for f in dataclasses.fields(self._cls):
+            values = [getattr(s, f.name) for s in samples]
+            none = [v is None for v in values]
+            present = [v for v in values if v is not None]
+            mask = np.array(none, bool) if any(none) else None
+            if all(type(v) is float for v in present):
+                col: Any = np.array([0.0 if v is None else v for v in values], np.float64)
+            elif all(type(v) is int and _INT64[0] <= v <= _INT64[1] for v in present):
+                col = np.array([0 if v is None else v for v in values], np.int64)
+            else:  # anything else (bool, numpy scalars, strings): kept as it is
+                col, mask = tuple(values), None
+            self._columns.append((col, mask))
+
+    def __len__(self) -> int:
+        return self._n
+
+    def _rows(self, start: int, stop: int) -> Iterator[S]:
+        parts = []
+        for col, mask in self._columns:
+            vals = list(col[start:stop]) if isinstance(col, tuple) else col[start:stop].tolist()
+            if mask is not None:
+                vals = [None if m else v for v, m in zip(vals, mask[start:stop].tolist(),
+                                                          strict=True)]
+            parts.append(vals)
+        cls = self._cls
+        for row in zip(*parts, strict=True):
+            yield cls(*row)
+
+    def __iter__(self) -> Iterator[S]:
+        for start in range(0, self._n, _BLOCK):
+            yield from self._rows(start, min(start + _BLOCK, self._n))
+
+    @overload
+    def __getitem__(self, index: int) -> S: ...
+
+    @overload
+    def __getitem__(self, index: slice) -> tuple[S, ...]: ...
+
+    def __getitem__(self, index: int | slice) -> S | tuple[S, ...]:
+        if isinstance(index, slice):
+            return tuple(self[i] for i in range(*index.indices(self._n)))
+        i = int(index)
+        if i < 0:
+            i += self._n
+        if not 0 <= i < self._n:
+            raise IndexError("SampleColumns index out of range")
+        return next(self._rows(i, i + 1))
+
+    def __eq__(self, other: object) -> bool:
+        if not isinstance(other, Sequence) or isinstance(other, str | bytes):
+            return NotImplemented
+        return len(other) == self._n and all(a == b for a, b in zip(self, other, strict=True))
+
+    __hash__ = None  # type: ignore[assignment]
+
+    def __repr__(self) -> str:
+        name = self._cls.__name__ if self._cls is not None else "sample"
+        return f"SampleColumns({self._n} {name})"
+
+
+@dataclass(frozen=True, slots=True, eq=False)
+class CompactLog:
+    """What a replay keeps of a :class:`TelemetryLog`: the attitude, air data and GPS streams as
+    :class:`SampleColumns` (same samples, a fraction of the memory) and the report."""
+
+    attitude: SampleColumns[AttitudeSample]
+    air_data: SampleColumns[AirDataSample]
+    gps: SampleColumns[GpsSample]
+    report: LogReport
+
+
+def compact_log(log: TelemetryLog) -> CompactLog:
+    """``log``'s attitude, air data and GPS streams as columns (its fused position is dropped)."""
+    return CompactLog(SampleColumns(log.attitude), SampleColumns(log.air_data),
+                      SampleColumns(log.gps), log.report)
 
 
 def check_stream_names(names: Sequence[str], who: str) -> None:

@@ -43,7 +43,8 @@ without vision (same GPS denial) records the pure dead-reckoning solution for co
 Determinism: the same inputs and config give identical messages on every channel except
 ``/timing`` (wall-clock values, and the CPU time per stage :data:`STAGES` also returned in
 :attr:`ReplayResult.stage_s`). Memory is flat: frames are streamed one at a time and nothing per
-sample is kept (the telemetry samples themselves are held by the log reader).
+sample is kept; the telemetry is held as columns (:class:`~logs.flight_log.SampleColumns`) and
+its samples are rebuilt one block at a time as the event merge reaches them.
 """
 
 from __future__ import annotations
@@ -51,6 +52,7 @@ from __future__ import annotations
 __all__ = ["GPS_VERTICAL_FACTOR", "JPEG_QUALITY", "MIN_HEIGHT_AGL_M", "NO_GPS_PRIOR",
            "SOLUTION_RATE_HZ", "STAGES", "ReplayInputs", "ReplayResult", "make_localizer", "replay"]
 
+import gc
 import heapq
 import math
 import platform
@@ -58,7 +60,7 @@ import time
 from collections.abc import Iterator, Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 from tqdm import tqdm
 
@@ -67,12 +69,11 @@ from fusion.errors import InputError, MissingStreamError
 from fusion.geodesy import LocalTangentPlane
 from fusion.localizer import Localizer
 from fusion.navigator import Navigator
-from fusion.smoother import FixedLagSmootherNavigator
 from fusion.types import (
     CameraFrame,
 )
 from logs import mcap_io as ch
-from logs.flight_log import ATTITUDE, GPS_RAW_INT, VFR_HUD, TelemetryLog, read_flight_log
+from logs.flight_log import ATTITUDE, GPS_RAW_INT, VFR_HUD, CompactLog, compact_log, read_flight_log
 from logs.mcap_input import McapFrameSource, is_mcap, read_recorded_log, read_recorded_setup
 from logs.replay_localize import (
     MIN_HEIGHT_AGL_M,
@@ -93,6 +94,9 @@ from logs.replay_run import (
 from logs.video import FrameReport, UnreadableFrame, open_frame_source
 from vision.camera import CameraModel, load_camera
 from vision.maps import GeoMap, load_map
+
+if TYPE_CHECKING:  # gtsam (~40 MB resident) is imported only when the smoother is built
+    from fusion.smoother import FixedLagSmootherNavigator
 
 
 @dataclass(frozen=True, slots=True)
@@ -204,16 +208,24 @@ def _events(log: Any, frames: Iterator[Any] | None, latency_s: float) -> Iterato
     return heapq.merge(*streams)
 
 
-def _read_log(inputs: ReplayInputs) -> TelemetryLog:
-    """The telemetry of a tlog, a DataFlash log or an fbnav recording, with the needed streams."""
+def _read_log(inputs: ReplayInputs) -> CompactLog:
+    """The telemetry of a tlog, a DataFlash log or an fbnav recording, with the needed streams,
+    held as columns (:class:`~logs.flight_log.SampleColumns`: the same samples in a fraction of
+    the memory). The reader's sample objects are freed here, and a full collection then empties
+    the interpreter's free lists, whose cached tuples would otherwise keep the parser's memory
+    arenas (~25 MB after an hour's tlog) from going back to the system."""
     if not inputs.is_recording:
-        return read_flight_log(inputs.telemetry, require=(ATTITUDE, VFR_HUD, GPS_RAW_INT))
-    log = read_recorded_log(inputs.telemetry)
-    for stream, topic in ((log.attitude, ch.ATTITUDE), (log.air_data, ch.AIR_DATA),
-                          (log.gps, ch.GPS)):
-        if not stream:
-            raise MissingStreamError(f"{inputs.telemetry}: recording has no {topic} messages")
-    return log
+        log = read_flight_log(inputs.telemetry, require=(ATTITUDE, VFR_HUD, GPS_RAW_INT))
+    else:
+        log = read_recorded_log(inputs.telemetry)
+        for stream, topic in ((log.attitude, ch.ATTITUDE), (log.air_data, ch.AIR_DATA),
+                              (log.gps, ch.GPS)):
+            if not stream:
+                raise MissingStreamError(f"{inputs.telemetry}: recording has no {topic} messages")
+    compact = compact_log(log)
+    del log
+    gc.collect()
+    return compact
 
 
 def _open_frames(inputs: ReplayInputs, camera: CameraModel) -> Any:
@@ -251,8 +263,9 @@ def replay(inputs: ReplayInputs, config: FbnavConfig, out: str | Path, *,
     started, cpu_started = time.perf_counter(), time.process_time()
     log = _read_log(inputs)
     log_read_s = time.process_time() - cpu_started
-    gps_ok = [g for g in log.gps if g.has_3d_fix and g.t_s < config.replay.gps_denied_from_s]
-    if not gps_ok:
+    gps_first = next((g for g in log.gps
+                      if g.has_3d_fix and g.t_s < config.replay.gps_denied_from_s), None)
+    if gps_first is None:
         raise MissingStreamError(f"{inputs.telemetry}: no valid 3D GPS fix before GPS denial to "
                                  "initialise the navigator from")
     recorded = read_recorded_setup(inputs.telemetry) if inputs.is_recording else None
@@ -276,7 +289,7 @@ def replay(inputs: ReplayInputs, config: FbnavConfig, out: str | Path, *,
     if geo_map is not None:
         ltp, ground_m = geo_map.ltp, geo_map.ground_elevation_amsl_m
     else:
-        ltp, ground_m = LocalTangentPlane(gps_ok[0].lat_deg, gps_ok[0].lon_deg, 0.0), 0.0
+        ltp, ground_m = LocalTangentPlane(gps_first.lat_deg, gps_first.lon_deg, 0.0), 0.0
         notes.append("no map: navigation frame anchored at the first GPS fix")
     loc = None
     if source is not None:
@@ -285,6 +298,8 @@ def replay(inputs: ReplayInputs, config: FbnavConfig, out: str | Path, *,
     open_loop = config.replay.mode == "open-loop"
     nav: Navigator | FixedLagSmootherNavigator
     if config.smoother.enabled:
+        from fusion.smoother import FixedLagSmootherNavigator
+
         nav = FixedLagSmootherNavigator(config, ltp, ground_m, None if open_loop else loc)
         notes.append(f"navigator: GTSAM fixed-lag smoother (lag {config.smoother.lag_s:g} s)")
     else:

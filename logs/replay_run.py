@@ -10,7 +10,7 @@ import platform
 import resource
 import time
 from importlib.metadata import PackageNotFoundError, version
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import cv2
 import numpy as np
@@ -20,13 +20,15 @@ from fusion.geodesy import LocalTangentPlane
 from fusion.localizer import LocalizerPrior
 from fusion.models import gps_horizontal_sigma_m
 from fusion.navigator import Navigator
-from fusion.smoother import FixedLagSmootherNavigator
 from fusion.types import CameraFrame, NoFix, NoFixReason, UpdateDiagnostics, VisionFix, horizontal_sigma_m
 from logs import mcap_io as ch
 from logs.replay_localize import NO_GPS_PRIOR, LogPrior, RecordingLocalizer
 from logs.video import UnreadableFrame
 from vision.camera import CameraModel
 from vision.maps import GeoMap
+
+if TYPE_CHECKING:  # not at run time: gtsam is imported only when the smoother is built
+    from fusion.smoother import FixedLagSmootherNavigator
 
 SOLUTION_RATE_HZ = 10.0
 """Navigation solutions are recorded at most this often (first sample of each 0.1 s bin)."""

@@ -220,6 +220,13 @@ def _scan(path: Path, dialect: str) -> _Scan:
         scan.corrupt = max(int(conn.mav.total_receive_errors), sum(scan.bad_data.values()))
     finally:
         conn.close()
+        # pymavlink keeps the last connection it opened in ``mavutil.mavfile_global`` (for its
+        # expression helpers, unused here), and with it the reader's index of every packet: let
+        # it go (a reference cycle, hence the collection). An hour of 20 Hz telemetry: -28 MB.
+        if mavutil.mavfile_global is conn:
+            mavutil.mavfile_global = None
+        del conn
+        gc.collect()
     scan.trailing_bytes = max(filesize - last_end, 0)
     return scan
 

@@ -62,7 +62,7 @@ def test_bench_report_has_speed_stages_and_a_memory_run(tiny: Path, cache: Path)
     assert 0.0 < report["map_load_cpu_s"] < report["stage_s"]["setup"]  # part of the setup
     assert report["speed_x_realtime"] == pytest.approx(report["duration_s"] / report["wall_s"])
     assert math.isfinite(report["cpu_speed_x_realtime"]) and report["cores"] == 1
-    assert report["peak_rss_mb"] > 50.0  # numpy + OpenCV + gtsam are loaded in the child
+    assert report["peak_rss_mb"] > 50.0  # numpy, OpenCV and the localiser are loaded in the child
     mem = report["memory"]
     assert mem["duration_s"] == pytest.approx(3.0, abs=0.3) and mem["frames"] == 4
     assert mem["one_hour"] is False and mem["rss_target_met"] is None  # too short to judge

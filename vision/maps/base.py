@@ -22,6 +22,7 @@ from __future__ import annotations
 
 import enum
 import math
+import weakref
 from collections.abc import Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -171,7 +172,7 @@ class MapTile:
         if self.image is None:
             raise MapError(f"tile {self.name} is a gap")
         if not self._pyramid:
-            mask = (np.full(self.image.shape[:2], 255, np.uint8) if self.valid is None
+            mask = (_all_valid(self.image.shape[:2]) if self.valid is None
                     else self.valid.astype(np.uint8) * 255)
             self._pyramid.append((self.image, mask))
         while len(self._pyramid) <= k:
@@ -181,9 +182,27 @@ class MapTile:
             # pyrDown keeps the even pixels: level-k pixel x sits at full-resolution x * 2**k.
             # The mask goes through the same kernel: a pixel whose colour mixes in nodata is nodata.
             img2 = cv2.pyrDown(img)
-            m2 = np.where(cv2.pyrDown(m) == 255, 255, 0).astype(np.uint8)
+            # An all-valid tile's mask stays all 255 (the kernel's weights sum to one).
+            m2 = (_all_valid(img2.shape[:2]) if self.valid is None
+                  else np.where(cv2.pyrDown(m) == 255, 255, 0).astype(np.uint8))
             self._pyramid.append((img2, m2))
         return self._pyramid[min(k, len(self._pyramid) - 1)]
+
+
+_ALL_VALID: weakref.WeakValueDictionary[tuple[int, ...], NDArray[np.uint8]] = (
+    weakref.WeakValueDictionary())
+
+
+def _all_valid(shape: tuple[int, ...]) -> NDArray[np.uint8]:
+    """A read-only all-255 validity mask of ``shape``, shared by every tile without a ``valid``
+    mask while any of them holds it (a map's equal-sized tiles then keep one full-resolution mask
+    instead of one each: 4 × 5.8 MB for the built-in procedural map's pyramid level 0)."""
+    mask = _ALL_VALID.get(shape)
+    if mask is None:
+        mask = np.full(shape, 255, np.uint8)
+        mask.setflags(write=False)
+        _ALL_VALID[shape] = mask
+    return mask
 
 
 class GeoMap:
