@@ -222,11 +222,11 @@ def _scan(path: Path, dialect: str) -> _Scan:
         conn.close()
         # pymavlink keeps the last connection it opened in ``mavutil.mavfile_global`` (for its
         # expression helpers, unused here), and with it the reader's index of every packet: let
-        # it go (a reference cycle, hence the collection). An hour of 20 Hz telemetry: -28 MB.
+        # it go, and break the parser <-> connection cycle so that it is freed at once rather
+        # than at the next full collection. An hour of 20 Hz telemetry: -28 MB.
         if mavutil.mavfile_global is conn:
             mavutil.mavfile_global = None
-        del conn
-        gc.collect()
+        conn.mav = None
     scan.trailing_bytes = max(filesize - last_end, 0)
     return scan
 
