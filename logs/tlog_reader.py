@@ -223,7 +223,7 @@ def _scan(path: Path, dialect: str) -> _Scan:
         # pymavlink keeps the last connection it opened in ``mavutil.mavfile_global`` (for its
         # expression helpers, unused here), and with it the reader's index of every packet: let
         # it go, and break the parser <-> connection cycle so that it is freed at once rather
-        # than at the next full collection. An hour of 20 Hz telemetry: -28 MB.
+        # than at the next full collection. After an hour of 20 Hz telemetry: -6 MB of RSS.
         if mavutil.mavfile_global is conn:
             mavutil.mavfile_global = None
         conn.mav = None
