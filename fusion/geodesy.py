@@ -111,6 +111,6 @@ def _forward_jacobian_inverse(lat0_deg: float, lon0_deg: float, h0_m: float) -> 
         minus = pymap3d.geodetic2ned(lat0_deg - dx[0], lon0_deg - dx[1], h0_m - dx[2], lat0_deg,
                                      lon0_deg, h0_m)
         J[:, k] = (np.array(plus, dtype=float) - np.array(minus, dtype=float)) / (2.0 * steps[k])
-    out = np.linalg.inv(J)
+    out: FloatArray = np.asarray(np.linalg.inv(J), dtype=np.float64)
     out.setflags(write=False)
     return out
