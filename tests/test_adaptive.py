@@ -43,7 +43,7 @@ def test_covariance_matching_recovers_the_true_scale(k_true: float) -> None:
 def test_the_scale_used_is_divided_out_and_rejected_or_early_records_do_not_count() -> None:
     est = FixNoiseScale(window=20, min_fixes=5)
     for _ in range(4):
-        est.add(_record((3.0, 3.0), 0.0, 2.0), 2.0)  # nu^2 = 9 = 4.5 x R0 (R0 = 1)
+        est.add(_record((3.0, 3.0), 0.0, 2.0), 2.0)  # nu^2 = 9 = 9 R0 (R0 = R used / 2 = 1)
     assert est.scale == 1.0  # fewer than min_fixes
     est.add(_record((100.0, 100.0), 0.0, 2.0, fused=False), 2.0)
     assert est.scale == 1.0
