@@ -3,9 +3,10 @@ solve's projection with its Jacobian, the whole Levenberg-Marquardt pose solve (
 accumulated in one pass, a small Cholesky solve; :func:`lm_pose`), and the consistency
 correction's Gaussian pair sum.
 
-Why the solve is compiled too: its numpy version spent ~1.4 ms a frame in small-array overhead
-(~5 evaluations per solve, ~1.7 solves a frame, each evaluation a dozen numpy calls on
-(N, 2, 6) arrays); the kernel does a solve in ~50 us.
+Why the solve is compiled too: its numpy version was dominated by small-array overhead (~5
+evaluations per solve, ~1.7 solves a frame, each evaluation a dozen numpy calls on (N, 2, 6)
+arrays); compiled, the bench's solve stage fell from 2.7-3.0 to 1.2 ms a frame (`fbnav bench
+vision`, old and new code alternated in one sitting, docs/results.md).
 
 Why numba (``docs/architecture.md``, dependencies): the matcher's descriptor comparisons are
 hundreds of thousands of 256-bit Hamming distances per frame. OpenCV 5.1's pip wheel computes them
