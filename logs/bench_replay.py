@@ -12,14 +12,24 @@ the CPU time of the whole call):
 
 - ``log_reading`` — reading the telemetry log into samples;
 - ``setup`` — loading the map, building the localiser, opening the video and the MCAP (the map
-  load alone is also reported as ``map_load_cpu_s``: for the built-in procedural map it is the
-  ~1.7 s generation of a synthetic image, which a flight loading a map file does not pay);
+  load alone is also reported as ``map_load_cpu_s``; see *Map* below);
 - ``video_decode`` — decoding the selected frames (and grabbing the skipped ones);
 - ``frame_recording`` — the JPEG encode of each frame, the decode the localiser sees, the write;
 - ``navigator`` — EKF (or smoother) and dead-reckoning twin updates, without the localiser;
 - ``localiser`` — the vision matcher;
 - ``telemetry`` — the remainder: recording every input sample and output record (JSON, protobuf,
   MCAP chunks and compression), solution building, event merging, the progress bar.
+
+Map. A flight loads its map from a file; generating the built-in procedural map takes ~1.5 s of
+CPU, which no flight pays. The speed run therefore reads a built-in map from files stored once in
+the cache (:func:`cached_map_file`, :mod:`logs.map_file`: each tile a four-corner map, an
+uncompressed TIFF and its JSON, ~0.1 s to read; ``map-<key>`` with a key over the map spec, the
+generator's and the geodesy's source and the numpy/OpenCV/pymap3d versions). The files are
+checked when written to read back **bit-identical** to the generated map (pixels, corners,
+homographies, NED origin, name and source string), so the replay — and its recording — is the
+same as with the generated map; the report says so (``map_load``, ``map_file``).
+``bench_replay(map_from_file=False)`` generates it in the run as before. The memory run still
+generates the map (as it was measured).
 
 Memory. Peak RSS is what matters for an hour-long flight, so it is measured on a **one-hour**
 version of the same pattern scenario (``duration_s = 3600``, same map, same 5 Hz frames). Its
@@ -169,22 +179,58 @@ def long_spec(spec: ScenarioSpec, duration_s: float) -> ScenarioSpec:
     return dataclasses.replace(spec, name=f"{spec.name}-{duration_s:g}s", duration_s=duration_s)
 
 
-def _child(folder: str, map_spec: str, config: FbnavConfig, out: str, conn: Any) -> None:
+def map_files_key(map_spec: str) -> str:
+    """Cache key of a built-in map's files: the spec and everything its pixels and corners are
+    computed with (the generator's and the geodesy's source, numpy, OpenCV, pymap3d versions)."""
+    from importlib.metadata import version
+
+    import cv2
+
+    import fusion.geodesy
+    import vision.maps.procedural
+
+    h = hashlib.sha256(map_spec.encode())
+    for module in (vision.maps.procedural, fusion.geodesy):
+        h.update(Path(str(module.__file__)).read_bytes())
+    h.update(f"{np.__version__} {cv2.__version__} {version('pymap3d')}".encode())
+    return h.hexdigest()[:16]
+
+
+def cached_map_file(map_spec: str, cache_dir: str | Path | None = None) -> Path | None:
+    """A built-in map (``builtin:...``) stored once as files in the cache
+    (:mod:`logs.map_file`: four-corner tiles, bit-identical when read back, checked when
+    written); None for a map that already is a file."""
+    if not map_spec.startswith("builtin:"):
+        return None
+    from logs.map_file import TILESET, cached_map_files
+    from vision.maps import load_map
+
+    folder = cache_root(cache_dir) / f"map-{map_files_key(map_spec)}"
+    if (folder / TILESET).is_file():
+        return folder / TILESET
+    return cached_map_files(load_map(map_spec), folder)
+
+
+def _child(folder: str, map_spec: str, map_file: str | None, config: FbnavConfig, out: str,
+           conn: Any) -> None:
     """Child process: one core, one OpenCV thread, replay, send the result back."""
     if hasattr(os, "sched_setaffinity"):
         os.sched_setaffinity(0, {min(os.sched_getaffinity(0))})
     import cv2
 
     cv2.setNumThreads(1)
+    from logs.map_file import read_map_files
     from logs.replay import ReplayInputs, replay
     from vision.maps import load_map
 
     try:
-        # The map is loaded here, not inside replay(), only to time it apart (``map_load_cpu_s``:
-        # generating the built-in procedural map is most of ``setup``); it is added back to the
-        # setup stage, the wall and CPU times, so the speeds still cover the whole pipeline.
+        # The map is loaded here, not inside replay(), to time it apart (``map_load_cpu_s``) and
+        # to read a built-in map from its cached files (``map_file``, the same map bit for bit)
+        # instead of generating it; the load is added back to the setup stage, the wall and CPU
+        # times, so the speeds still cover the whole pipeline. ``map_spec`` stays the replay's
+        # map spec, so the recording's metadata is the same either way.
         started, cpu_started = time.perf_counter(), time.process_time()
-        geo_map = load_map(map_spec)
+        geo_map = read_map_files(map_file) if map_file else load_map(map_spec)
         map_cpu, map_wall = time.process_time() - cpu_started, time.perf_counter() - started
         result = replay(ReplayInputs.scenario(folder, map_spec), config, out, geo_map=geo_map)
         stage = {**result.stage_s, "setup": result.stage_s["setup"] + map_cpu}
@@ -201,10 +247,12 @@ def _child(folder: str, map_spec: str, config: FbnavConfig, out: str, conn: Any)
         conn.close()
 
 
-def replay_isolated(folder: Path, map_spec: str, config: FbnavConfig, out: Path
+def replay_isolated(folder: Path, map_spec: str, config: FbnavConfig, out: Path,
+                    map_file: Path | None = None
                     ) -> tuple[Any, list[tuple[float, float]], float]:
     """Replay ``folder`` in a fresh child process: (ReplayResult with the map load included,
-    [(wall_s, rss_mb)] samples, CPU seconds of the map load)."""
+    [(wall_s, rss_mb)] samples, CPU seconds of the map load). ``map_file``: the map read from
+    these files (:func:`cached_map_file`) instead of loaded from ``map_spec``."""
     import psutil
 
     ctx = multiprocessing.get_context("spawn")
@@ -212,8 +260,9 @@ def replay_isolated(folder: Path, map_spec: str, config: FbnavConfig, out: Path
     saved = {k: os.environ.get(k) for k in _THREAD_ENV}
     os.environ.update(dict.fromkeys(_THREAD_ENV, "1"))
     try:
-        proc = ctx.Process(target=_child, args=(str(folder), map_spec, config, str(out),
-                                                child_conn))
+        proc = ctx.Process(target=_child, args=(str(folder), map_spec,
+                                                str(map_file) if map_file else None, config,
+                                                str(out), child_conn))
         proc.start()
     finally:
         for k, v in saved.items():
@@ -279,18 +328,27 @@ def _flatness(samples: list[tuple[float, float]], peak_mb: float) -> dict[str, A
 
 def bench_replay(scenario: str | Path = DEFAULT_SCENARIO, *, memory: bool = True,
                  memory_duration_s: float = ONE_HOUR_S, smoother: bool = False,
-                 cache_dir: str | Path | None = None, progress: bool = False) -> dict[str, Any]:
-    """Speed (and, with ``memory``, the one-hour peak RSS) of a closed-loop replay (module doc)."""
+                 cache_dir: str | Path | None = None, progress: bool = False,
+                 map_from_file: bool = True) -> dict[str, Any]:
+    """Speed (and, with ``memory``, the one-hour peak RSS) of a closed-loop replay (module doc).
+
+    ``map_from_file`` (default): the speed run reads a built-in map from its cached files
+    (:func:`cached_map_file`) instead of generating it; False generates it in the run."""
     spec = scenario_spec(scenario)
     config = override(FbnavConfig(), "smoother.enabled", True) if smoother else FbnavConfig()
     out_dir = Path(tempfile.mkdtemp(prefix="fbnav-bench-replay-"))
     try:
         folder = cached_scenario(spec, cache_dir, progress)
-        result, samples, map_cpu = replay_isolated(folder, spec.map, config, out_dir / "run.mcap")
+        map_file = cached_map_file(spec.map, cache_dir) if map_from_file else None
+        result, samples, map_cpu = replay_isolated(folder, spec.map, config, out_dir / "run.mcap",
+                                                   map_file)
         report: dict[str, Any] = {
             "scenario": spec.name, "map": spec.map, "frame_rate_hz": spec.frame_rate_hz,
             "navigator": "smoother" if smoother else "ekf", "cache": str(folder),
             **_speed(result), "map_load_cpu_s": map_cpu,
+            "map_load": ("cached files, bit-identical to the generated map" if map_file
+                         else "generated" if spec.map.startswith("builtin:") else "map file"),
+            "map_file": str(map_file) if map_file else None,
             "target_speed_x_realtime": TARGET_SPEED_X,
             "speed_target_met": result.speed_x_realtime >= TARGET_SPEED_X,
             "cpu_count": os.cpu_count(), "load_average_1min": os.getloadavg()[0],
@@ -303,7 +361,7 @@ def bench_replay(scenario: str | Path = DEFAULT_SCENARIO, *, memory: bool = True
             long_result, long_samples, _ = replay_isolated(long_folder, long.map, config,
                                                         out_dir / "long.mcap")
             report["memory"] = {
-                "scenario": long.name, "duration_s": long_result.duration_s,
+                "scenario": long.name, "map_load": "generated", "duration_s": long_result.duration_s,
                 "frames": long_result.frames_used, "wall_s": long_result.wall_s,
                 "speed_x_realtime": long_result.speed_x_realtime,
                 **_flatness(long_samples, long_result.peak_rss_mb),

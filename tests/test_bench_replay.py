@@ -7,11 +7,14 @@ from __future__ import annotations
 import math
 from pathlib import Path
 
+import numpy as np
 import pytest
 
 from fusion.errors import InputError
-from logs.bench_replay import bench_replay, cached_scenario, long_spec, scenario_spec
+from logs.bench_replay import bench_replay, cached_map_file, cached_scenario, long_spec, scenario_spec
+from logs.map_file import map_differences, read_map_files, write_map_files
 from logs.replay import STAGES
+from vision.maps import load_map, map_from_array
 
 TINY = """
 name = "tiny"
@@ -60,6 +63,8 @@ def test_bench_report_has_speed_stages_and_a_memory_run(tiny: Path, cache: Path)
     assert sum(report["stage_s"].values()) == pytest.approx(report["cpu_s"], rel=1e-6)
     assert report["stage_s"]["localiser"] > 0.0 and report["stage_s"]["video_decode"] > 0.0
     assert 0.0 < report["map_load_cpu_s"] < report["stage_s"]["setup"]  # part of the setup
+    assert report["map_file"] is not None and Path(report["map_file"]).is_file()
+    assert report["map_load"].startswith("cached files")
     assert report["speed_x_realtime"] == pytest.approx(report["duration_s"] / report["wall_s"])
     assert math.isfinite(report["cpu_speed_x_realtime"]) and report["cores"] == 1
     assert report["peak_rss_mb"] > 50.0  # numpy, OpenCV and the localiser are loaded in the child
@@ -67,3 +72,39 @@ def test_bench_report_has_speed_stages_and_a_memory_run(tiny: Path, cache: Path)
     assert mem["duration_s"] == pytest.approx(3.0, abs=0.3) and mem["frames"] == 4
     assert mem["one_hour"] is False and mem["rss_target_met"] is None  # too short to judge
     assert mem["peak_rss_mb"] > 50.0
+
+
+def test_a_stored_map_reads_back_bit_identical(tmp_path: Path) -> None:
+    # GIVEN a procedural map with a gap tile, and a one-tile map with a validity mask
+    gapped = load_map("builtin:procedural?size_m=300x300&gsd_m=0.5&with_gap=1&seed=4")
+    rng = np.random.default_rng(1)
+    image = rng.integers(0, 256, (40, 60, 3), dtype=np.uint8)
+    valid = rng.random((40, 60)) > 0.2
+    masked = map_from_array(image, [[60.01, 22.0], [60.01, 22.002], [60.0, 22.002],
+                                    [60.0, 22.0]], "masked", 12.5, valid=valid)
+    for k, geo_map in enumerate((gapped, masked)):
+        # WHEN it is written as files and read back
+        back = read_map_files(write_map_files(geo_map, tmp_path / f"m{k}"))
+        # THEN nothing differs, bit for bit (pixels, masks, corners, homographies, frame)
+        assert map_differences(geo_map, back) == []
+        assert [t.is_gap for t in back.tiles] == [t.is_gap for t in geo_map.tiles]
+    assert gapped.tiles[1].is_gap and masked.tiles[0].valid is not None
+    # and a changed pixel or corner is noticed
+    other = read_map_files(tmp_path / "m1")
+    assert other.tiles[0].image is not None
+    other.tiles[0].image[0, 0, 0] ^= 1
+    assert map_differences(masked, other) == ["tile masked: image differs"]
+    shifted = map_from_array(image, [[60.01, 22.0], [60.01, 22.002], [60.0, 22.002],
+                                     [60.0, 22.0000001]], "masked", 12.5, valid=valid)
+    assert "tile masked: corners_latlon differs" in map_differences(masked, shifted)
+
+
+def test_builtin_maps_are_stored_once_in_the_cache(tmp_path: Path) -> None:
+    spec = "builtin:procedural?size_m=300x300&gsd_m=0.5"
+    path = cached_map_file(spec, tmp_path)
+    assert path is not None and map_differences(load_map(spec), read_map_files(path)) == []
+    stamp = path.stat().st_mtime_ns
+    assert cached_map_file(spec, tmp_path) == path and path.stat().st_mtime_ns == stamp
+    assert cached_map_file(str(tmp_path / "map.csv"), tmp_path) is None  # already a file
+    with pytest.raises(InputError, match="must be empty"):
+        write_map_files(load_map(spec), path.parent)
