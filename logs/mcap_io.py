@@ -56,8 +56,10 @@ from __future__ import annotations
 
 import dataclasses
 import functools
+import io
 import json
 import math
+import struct
 import time
 from collections.abc import Mapping
 from pathlib import Path
@@ -67,6 +69,8 @@ import numpy as np
 from foxglove_schemas_protobuf.CompressedImage_pb2 import CompressedImage
 from foxglove_schemas_protobuf.LocationFix_pb2 import LocationFix
 from google.protobuf.timestamp_pb2 import Timestamp
+from mcap.opcode import Opcode
+from mcap.records import MessageIndex
 from mcap.writer import CompressionType
 from mcap.writer import Writer as McapWriter
 from mcap_protobuf.schema import register_schema
@@ -132,13 +136,42 @@ def json_bytes(record: Mapping[str, Any]) -> bytes:
     inf or numpy values goes through :func:`clean_json` first. Both give the same bytes.
     """
     try:
-        text = _ENCODER.encode(record)
+        text = _encode(record)
     except (TypeError, ValueError):  # numpy values, NaN or inf: clean first
-        text = _ENCODER.encode(clean_json(record))
+        text = _encode(clean_json(record))
     return text.encode("utf-8")
 
 
 _ENCODER = json.JSONEncoder(sort_keys=True, separators=(",", ":"), allow_nan=False)
+
+
+def _c_encoder() -> Any:
+    """The C encoder ``_ENCODER.encode`` builds on every call, built once (``None`` when this
+    Python has none or it does not give ``_ENCODER``'s bytes on a probe). No circular-reference
+    check (records are trees): a stale marker left by a failed pass cannot affect the next."""
+    make = getattr(json.encoder, "c_make_encoder", None)
+    if make is None:
+        return None
+    try:
+        enc = make(None, _ENCODER.default, json.encoder.encode_basestring_ascii, None, ":", ",",
+                   True, False, False)
+        probe = {"b": [1.0000000000000002, -0.1, 1e-05, 1e16, 3], "a": None, "c": "é\"\n",
+                 "d": {"z": True, "y": 2**70}}
+        if "".join(enc(probe, 0)) != _ENCODER.encode(probe):
+            return None
+    except Exception:  # noqa: BLE001 - any surprise: use the plain encoder
+        return None
+    return enc
+
+
+_C_ENCODER = _c_encoder()
+
+
+def _encode(record: Any) -> str:
+    """``_ENCODER.encode(record)`` (the same text), through the prebuilt C encoder if any."""
+    if _C_ENCODER is None:
+        return _ENCODER.encode(record)
+    return "".join(_C_ENCODER(record, 0))
 
 
 def enu_covariance_from_ned(cov_ne: Any, var_up_m2: float) -> tuple[float, ...]:
@@ -184,6 +217,62 @@ def compressed_image(t_s: float, jpeg: bytes, frame_id: str = "camera",
 # Writing
 # --------------------------------------------------------------------------------------------------
 
+_MESSAGE_HEAD = struct.Struct("<BQHIQQ")  # opcode, record length, channel, sequence, log, publish
+
+
+def fast_message_adder(writer: McapWriter) -> Any:
+    """``writer.add_message`` without its per-message Python objects, or None when this ``mcap``
+    writer does not have the internals it works on (then the public call is used).
+
+    It does what ``mcap`` 1.x's ``Writer.add_message`` does for a chunked writer, byte for byte:
+    the statistics (message count and time range, count per channel), the open chunk's time range,
+    message index entry (log time, offset in the chunk) and the Message record (opcode 0x05,
+    length, channel id, sequence, log time, publish time, data), and it closes the chunk once it
+    exceeds the chunk size. ``tests/test_mcap_io.py`` checks that both give identical files.
+    About 3x cheaper per message (no ``Message`` dataclass, one ``struct`` pack instead of six
+    writes and a seek).
+    """
+    stats = getattr(writer, "_Writer__statistics", None)
+    chunk = getattr(writer, "_Writer__chunk_builder", None)
+    chunk_size = getattr(writer, "_Writer__chunk_size", None)
+    finalize = getattr(writer, "_Writer__finalize_chunk", None)
+    buffer = getattr(getattr(chunk, "record_writer", None), "_buffer", None)
+    if (stats is None or chunk is None or not isinstance(chunk_size, int) or finalize is None
+            or not isinstance(buffer, io.BytesIO)
+            or not all(hasattr(stats, a) for a in ("message_count", "message_start_time",
+                                                   "message_end_time", "channel_message_counts"))
+            or not all(hasattr(chunk, a) for a in ("num_messages", "message_start_time",
+                                                   "message_end_time", "message_indices"))):
+        return None
+    counts = stats.channel_message_counts
+    indices = chunk.message_indices
+    pack, opcode = _MESSAGE_HEAD.pack, int(Opcode.MESSAGE)
+
+    def add_message(channel_id: int, log_time: int, data: bytes, publish_time: int,
+                    sequence: int = 0) -> None:
+        if stats.message_count == 0 or log_time < stats.message_start_time:
+            stats.message_start_time = log_time
+        if log_time > stats.message_end_time:
+            stats.message_end_time = log_time
+        counts[channel_id] += 1
+        stats.message_count += 1
+        if chunk.num_messages == 0 or log_time < chunk.message_start_time:
+            chunk.message_start_time = log_time
+        if log_time > chunk.message_end_time:
+            chunk.message_end_time = log_time
+        out = chunk.record_writer._buffer  # replaced by a new BytesIO whenever a chunk ends
+        index = indices.get(channel_id)
+        if index is None:
+            index = indices[channel_id] = MessageIndex(channel_id=channel_id, records=[])
+        index.records.append((log_time, out.tell()))
+        chunk.num_messages += 1
+        out.write(pack(opcode, 22 + len(data), channel_id, sequence, log_time, publish_time))
+        out.write(data)
+        if out.tell() > chunk_size:
+            finalize()
+
+    return add_message
+
 
 class McapRecorder:
     """Write protobuf and JSON channels to ``path`` with bounded loss on a crash (module doc).
@@ -205,6 +294,7 @@ class McapRecorder:
         self._writer = McapWriter(self._fh, chunk_size=chunk_size,
                                   compression=CompressionType.ZSTD)
         self._writer.start(profile=PROFILE, library="fbnav")
+        self._add_message = fast_message_adder(self._writer) or self._writer.add_message
         self._fh.flush()  # the magic and header reach the disk at once
         self._json_schemas = dict(json_schemas or {})
         self._topic_schema = dict(topic_schema or {})
@@ -247,7 +337,7 @@ class McapRecorder:
             seq = int(sequence)
         log_ns = log_time_ns(t_s)
         pub_ns = log_ns if publish_t_s is None else log_time_ns(publish_t_s)
-        self._writer.add_message(channel, log_ns, data, pub_ns, seq)
+        self._add_message(channel, log_ns, data, pub_ns, seq)
         self.message_count += 1
         if time.monotonic() - self._last_flush >= self.flush_interval_s:
             self.flush()

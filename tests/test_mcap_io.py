@@ -80,6 +80,38 @@ def test_json_is_deterministic_and_never_nan() -> None:
             plain, sort_keys=True, separators=(",", ":")).encode()
 
 
+def test_the_fast_message_path_writes_the_same_file_as_the_mcap_library(tmp_path: Path) -> None:
+    """McapRecorder appends messages itself (``fast_message_adder``); the file must be the one
+    ``mcap``'s own ``Writer.add_message`` writes: same chunks, indexes, statistics, bytes."""
+    rng = np.random.default_rng(7)
+    plan = []  # (topic, t_s, size, flush after) in arrival order, times not monotonic
+    for k in range(3000):
+        topic = (ch.ATTITUDE, ch.GPS, ch.TIMING, ch.IMAGE)[int(rng.integers(4))]
+        t = max(0.0, 0.01 * k + float(rng.normal(0.0, 0.05)))
+        size = int(rng.integers(20_000, 90_000)) if topic == ch.IMAGE else int(rng.integers(1, 9))
+        plan.append((topic, t, size, rng.random() < 0.01))
+    files = []
+    for fast in (True, False):
+        path = tmp_path / f"{'fast' if fast else 'library'}.mcap"
+        rec = ch.fbnav_recorder(path, flush_interval_s=math.inf, chunk_size=64 * 1024)
+        assert (rec._add_message is not rec._writer.add_message) is True  # the fast path is on
+        if not fast:
+            rec._add_message = rec._writer.add_message
+        data_rng = np.random.default_rng(8)
+        for topic, t, size, flush in plan:
+            if topic == ch.IMAGE:
+                jpeg = data_rng.integers(0, 256, size, dtype=np.uint8).tobytes()
+                rec.write_proto(topic, ch.compressed_image(t, jpeg), t, t + 0.2, sequence=size)
+            else:
+                rec.write_json(topic, {"t_s": t, "x": list(range(size))}, t)
+            if flush:
+                rec.flush()
+        rec.finish()
+        files.append(path.read_bytes())
+    assert files[0] == files[1]
+    assert ch.scan_mcap(tmp_path / "fast.mcap").messages == len(plan)
+
+
 def test_negative_or_nan_log_time_is_an_error(tmp_path: Path) -> None:
     with ch.fbnav_recorder(tmp_path / "x.mcap") as rec:
         with pytest.raises(InputError, match="log time"):
