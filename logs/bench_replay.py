@@ -31,6 +31,17 @@ same as with the generated map; the report says so (``map_load``, ``map_file``).
 ``bench_replay(map_from_file=False)`` generates it in the run as before. The memory run still
 generates the map (as it was measured).
 
+Feature index. Likewise a user prepares a map before flight with ``fbnav map index``; the speed
+run's robust matcher loads the map's feature index built once into ``<cache>/feature-index``
+(:func:`cached_feature_index`: the levels for 40 m, 100 m and the scenario's height; the index's
+own key covers the map's content and the extraction settings) through
+``vision.feature_cache_dir``, instead of extracting map features as frames reach them. The index
+holds the same features the matcher extracts (``tests/test_map_index.py``), and on
+``demo_procedural`` every recorded message was identical with and without it (only the
+``config`` metadata names the cache folder); loading it costs ~0.25 s of setup and saves ~5 ms of
+localiser per frame. ``feature_index=False`` runs without one (``vision.feature_index = off``).
+The memory run does not use it (as it was measured).
+
 Memory. Peak RSS is what matters for an hour-long flight, so it is measured on a **one-hour**
 version of the same pattern scenario (``duration_s = 3600``, same map, same 5 Hz frames). Its
 telemetry is simulated in full (cheap), but its 18 000 frames come from the cheap direct renderer
@@ -211,6 +222,36 @@ def cached_map_file(map_spec: str, cache_dir: str | Path | None = None) -> Path 
     return cached_map_files(load_map(map_spec), folder)
 
 
+INDEX_AGL_M = (40.0, 100.0)
+"""Heights whose grid levels the bench's feature index holds (``fbnav map index``'s default),
+besides the scenario's own."""
+
+
+def cached_feature_index(spec: ScenarioSpec, folder: Path, config: FbnavConfig,
+                         map_file: Path | None, cache_dir: str | Path | None = None
+                         ) -> Path | None:
+    """The map's feature index (``fbnav map index``) built once into ``<cache>/feature-index``
+    for the robust matcher, as a user prepares a map before a flight; the folder to give as
+    ``vision.feature_cache_dir`` (None for the paper matcher). The index's key covers the map's
+    content and the extraction settings, so a changed map or config gets a new one."""
+    if config.vision.matcher != "robust":
+        return None
+    from logs.map_file import read_map_files
+    from vision.camera import load_camera
+    from vision.localize.robust import RobustLocalizer
+    from vision.maps import load_map
+    from vision.maps.index import open_index
+
+    geo_map = read_map_files(map_file) if map_file else load_map(spec.map)
+    probe = RobustLocalizer(geo_map, load_camera(folder / "camera.toml"),
+                            dataclasses.replace(config.vision, feature_index="off"))
+    heights = (*INDEX_AGL_M, *((spec.agl_m,) if spec.flight is None else ()))
+    levels = sorted({lv for h in heights for lv in probe.levels_for(h)})
+    index_dir = cache_root(cache_dir) / "feature-index"
+    open_index(geo_map, probe.extraction_params, index_dir, levels, build=True)
+    return index_dir
+
+
 def _child(folder: str, map_spec: str, map_file: str | None, config: FbnavConfig, out: str,
            conn: Any) -> None:
     """Child process: one core, one OpenCV thread, replay, send the result back."""
@@ -329,19 +370,27 @@ def _flatness(samples: list[tuple[float, float]], peak_mb: float) -> dict[str, A
 def bench_replay(scenario: str | Path = DEFAULT_SCENARIO, *, memory: bool = True,
                  memory_duration_s: float = ONE_HOUR_S, smoother: bool = False,
                  cache_dir: str | Path | None = None, progress: bool = False,
-                 map_from_file: bool = True) -> dict[str, Any]:
+                 map_from_file: bool = True, feature_index: bool = True) -> dict[str, Any]:
     """Speed (and, with ``memory``, the one-hour peak RSS) of a closed-loop replay (module doc).
 
     ``map_from_file`` (default): the speed run reads a built-in map from its cached files
-    (:func:`cached_map_file`) instead of generating it; False generates it in the run."""
+    (:func:`cached_map_file`) instead of generating it; False generates it in the run.
+    ``feature_index`` (default): the speed run's localiser loads the map's feature index
+    prepared once in the cache (:func:`cached_feature_index`); False extracts map features as
+    it goes."""
     spec = scenario_spec(scenario)
     config = override(FbnavConfig(), "smoother.enabled", True) if smoother else FbnavConfig()
     out_dir = Path(tempfile.mkdtemp(prefix="fbnav-bench-replay-"))
     try:
         folder = cached_scenario(spec, cache_dir, progress)
         map_file = cached_map_file(spec.map, cache_dir) if map_from_file else None
-        result, samples, map_cpu = replay_isolated(folder, spec.map, config, out_dir / "run.mcap",
-                                                   map_file)
+        index_dir = (cached_feature_index(spec, folder, config, map_file, cache_dir)
+                     if feature_index else None)
+        speed_config = (override(config, "vision.feature_cache_dir", str(index_dir))
+                        if index_dir is not None else override(config, "vision.feature_index",
+                                                               "off"))
+        result, samples, map_cpu = replay_isolated(folder, spec.map, speed_config,
+                                                   out_dir / "run.mcap", map_file)
         report: dict[str, Any] = {
             "scenario": spec.name, "map": spec.map, "frame_rate_hz": spec.frame_rate_hz,
             "navigator": "smoother" if smoother else "ekf", "cache": str(folder),
@@ -349,6 +398,7 @@ def bench_replay(scenario: str | Path = DEFAULT_SCENARIO, *, memory: bool = True
             "map_load": ("cached files, bit-identical to the generated map" if map_file
                          else "generated" if spec.map.startswith("builtin:") else "map file"),
             "map_file": str(map_file) if map_file else None,
+            "feature_index": str(index_dir) if index_dir is not None else None,
             "target_speed_x_realtime": TARGET_SPEED_X,
             "speed_target_met": result.speed_x_realtime >= TARGET_SPEED_X,
             "cpu_count": os.cpu_count(), "load_average_1min": os.getloadavg()[0],
@@ -361,7 +411,8 @@ def bench_replay(scenario: str | Path = DEFAULT_SCENARIO, *, memory: bool = True
             long_result, long_samples, _ = replay_isolated(long_folder, long.map, config,
                                                         out_dir / "long.mcap")
             report["memory"] = {
-                "scenario": long.name, "map_load": "generated", "duration_s": long_result.duration_s,
+                "scenario": long.name, "map_load": "generated", "feature_index": None,
+                "duration_s": long_result.duration_s,
                 "frames": long_result.frames_used, "wall_s": long_result.wall_s,
                 "speed_x_realtime": long_result.speed_x_realtime,
                 **_flatness(long_samples, long_result.peak_rss_mb),

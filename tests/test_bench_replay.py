@@ -10,10 +10,19 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from fusion.config import FbnavConfig, override
 from fusion.errors import InputError
-from logs.bench_replay import bench_replay, cached_map_file, cached_scenario, long_spec, scenario_spec
+from logs import mcap_io as ch
+from logs.bench_replay import (
+    bench_replay,
+    cached_feature_index,
+    cached_map_file,
+    cached_scenario,
+    long_spec,
+    scenario_spec,
+)
 from logs.map_file import map_differences, read_map_files, write_map_files
-from logs.replay import STAGES
+from logs.replay import STAGES, ReplayInputs, replay
 from vision.maps import load_map, map_from_array
 
 TINY = """
@@ -65,6 +74,7 @@ def test_bench_report_has_speed_stages_and_a_memory_run(tiny: Path, cache: Path)
     assert 0.0 < report["map_load_cpu_s"] < report["stage_s"]["setup"]  # part of the setup
     assert report["map_file"] is not None and Path(report["map_file"]).is_file()
     assert report["map_load"].startswith("cached files")
+    assert report["feature_index"] is not None and list(Path(report["feature_index"]).glob("*.npz"))
     assert report["speed_x_realtime"] == pytest.approx(report["duration_s"] / report["wall_s"])
     assert math.isfinite(report["cpu_speed_x_realtime"]) and report["cores"] == 1
     assert report["peak_rss_mb"] > 50.0  # numpy, OpenCV and the localiser are loaded in the child
@@ -108,3 +118,26 @@ def test_builtin_maps_are_stored_once_in_the_cache(tmp_path: Path) -> None:
     assert cached_map_file(str(tmp_path / "map.csv"), tmp_path) is None  # already a file
     with pytest.raises(InputError, match="must be empty"):
         write_map_files(load_map(spec), path.parent)
+
+
+def test_the_bench_feature_index_leaves_every_message_unchanged(tiny: Path, cache: Path,
+                                                                tmp_path: Path) -> None:
+    # GIVEN the tiny scenario, its map from the cached files and the bench's feature index
+    spec = scenario_spec(tiny)
+    folder = cached_scenario(spec, cache)
+    map_file = cached_map_file(spec.map, cache)
+    index_dir = cached_feature_index(spec, folder, FbnavConfig(), map_file, cache)
+    assert index_dir is not None and list(index_dir.glob("*.npz"))
+    geo_map = read_map_files(map_file) if map_file else None
+    # WHEN it is replayed with the index and without any
+    outs = []
+    for name, cfg in (("index", override(FbnavConfig(), "vision.feature_cache_dir",
+                                         str(index_dir))),
+                      ("none", override(FbnavConfig(), "vision.feature_index", "off"))):
+        out = tmp_path / f"{name}.mcap"
+        result = replay(ReplayInputs.scenario(folder, spec.map), cfg, out, geo_map=geo_map)
+        assert result.vision_fixes > 0
+        outs.append([(m.topic, m.log_time_ns, m.data) for m in ch.read_messages(out)
+                     if m.topic not in ch.NONDETERMINISTIC_TOPICS])
+    # THEN every message is the same
+    assert outs[0] == outs[1] and len(outs[0]) > 20
