@@ -9,6 +9,7 @@ the frame is AMSL too). ``down = -(alt_amsl_m - h0_m)`` for points near the orig
 from __future__ import annotations
 
 import math
+from collections.abc import Callable
 from dataclasses import dataclass
 from functools import lru_cache
 
@@ -56,7 +57,10 @@ class LocalTangentPlane:
         :data:`FAST_INVERSE_RANGE_M` of the origin is found faster by inverting pymap3d's own
         forward conversion :meth:`ned_from_geodetic` with a fixed-Jacobian Newton iteration, to
         :data:`FAST_INVERSE_TOL_M` in the forward map (else the pymap3d call decides); a scalar
-        ``ned2geodetic`` costs ~0.18 ms of CPU, the inverse ~0.045 ms (load 5).
+        ``ned2geodetic`` costs ~0.18 ms of CPU, the inverse ~0.045 ms (load 5). The iteration
+        evaluates the forward conversion with the origin's part computed once
+        (:func:`_ned_forward`, bit-identical to ``pymap3d.geodetic2ned``): ~0.021 ms against
+        0.051-0.080 ms before (docs/replay.md, load 1.2-1.6).
         """
         n = np.asarray(north_m, dtype=float)
         e = np.asarray(east_m, dtype=float)
@@ -76,16 +80,17 @@ class LocalTangentPlane:
         if math.hypot(n, e, d) > FAST_INVERSE_RANGE_M:
             return None
         j_inv = _forward_jacobian_inverse(self.lat0_deg, self.lon0_deg, self.h0_m)
+        forward = _ned_forward(self.lat0_deg, self.lon0_deg, self.h0_m)
         target = np.array([n, e, d])
         x = np.array([self.lat0_deg, self.lon0_deg, self.h0_m]) + j_inv @ target
         for _ in range(4):
-            fn, fe, fd = pymap3d.geodetic2ned(x[0], x[1], x[2], self.lat0_deg, self.lon0_deg,
-                                              self.h0_m)
-            r = target - np.array([float(fn), float(fe), float(fd)])
-            if abs(r[0]) < FAST_INVERSE_TOL_M and abs(r[1]) < FAST_INVERSE_TOL_M \
-                    and abs(r[2]) < FAST_INVERSE_TOL_M:
+            lat, lon, alt = x.tolist()  # the same doubles as Python floats (cheaper scalar maths)
+            fn, fe, fd = forward(lat, lon, alt)
+            r0, r1, r2 = n - fn, e - fe, d - fd  # = target - [fn, fe, fd], element by element
+            if abs(r0) < FAST_INVERSE_TOL_M and abs(r1) < FAST_INVERSE_TOL_M \
+                    and abs(r2) < FAST_INVERSE_TOL_M:
                 return np.asarray(x[0]), np.asarray(x[1]), np.asarray(x[2])
-            x = x + j_inv @ r
+            x = x + j_inv @ np.array([r0, r1, r2])
         return None
 
 
@@ -94,6 +99,58 @@ FAST_INVERSE_RANGE_M = 50_000.0
 about range / Earth radius per iteration: 3 iterations to 1e-6 m at 50 km)."""
 FAST_INVERSE_TOL_M = 1e-6
 """Forward-conversion residual (m, each NED axis) at which the Newton inverse stops."""
+
+
+_WGS84_A_M = 6378137.0
+_WGS84_B_M = 6356752.31424518  # pymap3d's "wgs84" ellipsoid axes
+_A2 = _WGS84_A_M**2
+_B_OVER_A_2 = (_WGS84_B_M / _WGS84_A_M) ** 2
+
+
+def _ecef_from_geodetic(lat_deg: float, lon_deg: float, alt_m: float) -> tuple[float, float, float]:
+    """ECEF (m) of one WGS-84 point: ``pymap3d.geodetic2ecef``'s formula with the same numpy
+    functions and the same operations in the same order (so the same bits), without its
+    per-call ellipsoid construction."""
+    lat = np.radians(lat_deg)
+    lon = np.radians(lon_deg)
+    clat, slat = float(np.cos(lat)), float(np.sin(lat))
+    n = _A2 / float(np.hypot(_WGS84_A_M * clat, _WGS84_B_M * slat))
+    return ((n + alt_m) * clat * float(np.cos(lon)), (n + alt_m) * clat * float(np.sin(lon)),
+            (n * _B_OVER_A_2 + alt_m) * slat)
+
+
+NedForward = Callable[[float, float, float], tuple[float, float, float]]
+
+
+@lru_cache(maxsize=32)
+def _ned_forward(lat0_deg: float, lon0_deg: float, h0_m: float) -> NedForward:
+    """``pymap3d.geodetic2ned(lat, lon, h, lat0, lon0, h0)`` for one point with the origin's ECEF
+    position and trigonometry computed once: the same operations as pymap3d's
+    ``geodetic2enu``/``uvw2enu``, so bit-identical results (``tests/test_geodesy_fast.py``), ~4x
+    cheaper. Falls back to pymap3d itself if a probe point disagrees (another pymap3d)."""
+    x0, y0, z0 = _ecef_from_geodetic(lat0_deg, lon0_deg, h0_m)
+    lat0, lon0 = np.radians(lat0_deg), np.radians(lon0_deg)
+    cl, sl = float(np.cos(lat0)), float(np.sin(lat0))
+    co, so = float(np.cos(lon0)), float(np.sin(lon0))
+
+    def forward(lat_deg: float, lon_deg: float, alt_m: float) -> tuple[float, float, float]:
+        x, y, z = _ecef_from_geodetic(lat_deg, lon_deg, alt_m)
+        u, v, w = x - x0, y - y0, z - z0
+        t = co * u + so * v
+        east = -so * u + co * v
+        up = cl * t + sl * w
+        north = -sl * t + cl * w
+        return north, east, -up
+
+    def reference(lat_deg: float, lon_deg: float, alt_m: float) -> tuple[float, float, float]:
+        fn, fe, fd = pymap3d.geodetic2ned(lat_deg, lon_deg, alt_m, lat0_deg, lon0_deg, h0_m)
+        return float(fn), float(fe), float(fd)
+
+    probes = [(lat0_deg + 0.0123456789, lon0_deg - 0.0234567891, h0_m + 123.456),
+              (lat0_deg - 0.2, lon0_deg + 0.3, h0_m - 50.0)]
+    if any(forward(*p) != reference(*p) for p in probes):
+        return reference
+    return forward
 
 
 @lru_cache(maxsize=32)
