@@ -57,6 +57,7 @@ from __future__ import annotations
 import dataclasses
 import functools
 import io
+import itertools
 import json
 import math
 import struct
@@ -220,6 +221,19 @@ def compressed_image(t_s: float, jpeg: bytes, frame_id: str = "camera",
 _MESSAGE_HEAD = struct.Struct("<BQHIQQ")  # opcode, record length, channel, sequence, log, publish
 
 
+class _MessageIndex(MessageIndex):
+    """``mcap``'s MessageIndex record written with one ``struct`` pack for all its entries
+    instead of two 8-byte writes per message (the same bytes)."""
+
+    def write(self, stream: Any) -> None:
+        stream.start_record(Opcode.MESSAGE_INDEX)
+        stream.write2(self.channel_id)
+        stream.write4(len(self.records) * 16)
+        stream.write(struct.pack(f"<{2 * len(self.records)}Q",
+                                 *itertools.chain.from_iterable(self.records)))
+        stream.finish_record()
+
+
 def fast_message_adder(writer: McapWriter) -> Any:
     """``writer.add_message`` without its per-message Python objects, or None when this ``mcap``
     writer does not have the internals it works on (then the public call is used).
@@ -230,7 +244,8 @@ def fast_message_adder(writer: McapWriter) -> Any:
     length, channel id, sequence, log time, publish time, data), and it closes the chunk once it
     exceeds the chunk size. ``tests/test_mcap_io.py`` checks that both give identical files.
     About 3x cheaper per message (no ``Message`` dataclass, one ``struct`` pack instead of six
-    writes and a seek).
+    writes and a seek); the chunk's message indexes are packed in one call each
+    (:class:`_MessageIndex`).
     """
     stats = getattr(writer, "_Writer__statistics", None)
     chunk = getattr(writer, "_Writer__chunk_builder", None)
@@ -263,7 +278,7 @@ def fast_message_adder(writer: McapWriter) -> Any:
         out = chunk.record_writer._buffer  # replaced by a new BytesIO whenever a chunk ends
         index = indices.get(channel_id)
         if index is None:
-            index = indices[channel_id] = MessageIndex(channel_id=channel_id, records=[])
+            index = indices[channel_id] = _MessageIndex(channel_id=channel_id, records=[])
         index.records.append((log_time, out.tell()))
         chunk.num_messages += 1
         out.write(pack(opcode, 22 + len(data), channel_id, sequence, log_time, publish_time))

@@ -211,9 +211,11 @@ def _events(log: Any, frames: Iterator[Any] | None, latency_s: float) -> Iterato
 def _read_log(inputs: ReplayInputs) -> CompactLog:
     """The telemetry of a tlog, a DataFlash log or an fbnav recording, with the needed streams,
     held as columns (:class:`~logs.flight_log.SampleColumns`: the same samples in a fraction of
-    the memory). The reader's sample objects are freed here, and a full collection then empties
-    the interpreter's free lists, whose cached tuples would otherwise keep the parser's memory
-    arenas (~25 MB after an hour's tlog) from going back to the system."""
+    the memory). The reader's sample objects are freed here, and for a long log
+    (:data:`FULL_COLLECTION_MIN_SAMPLES`) a full collection then empties the interpreter's free
+    lists, whose cached tuples would otherwise keep the parser's memory arenas (~25 MB after an
+    hour's tlog) from going back to the system; a short log's hold little, and the collection
+    (~25-50 ms, mostly walking the loaded modules' objects) is not worth it."""
     if not inputs.is_recording:
         log = read_flight_log(inputs.telemetry, require=(ATTITUDE, VFR_HUD, GPS_RAW_INT))
     else:
@@ -224,8 +226,15 @@ def _read_log(inputs: ReplayInputs) -> CompactLog:
                 raise MissingStreamError(f"{inputs.telemetry}: recording has no {topic} messages")
     compact = compact_log(log)
     del log
-    gc.collect()
+    if len(compact.attitude) + len(compact.air_data) + len(compact.gps) \
+            >= FULL_COLLECTION_MIN_SAMPLES:
+        gc.collect()
     return compact
+
+
+FULL_COLLECTION_MIN_SAMPLES = 20_000
+"""Telemetry samples from which reading a log ends with a full collection (:func:`_read_log`):
+about 11 minutes of 20 Hz attitude + 10 Hz air data."""
 
 
 def _open_frames(inputs: ReplayInputs, camera: CameraModel) -> Any:

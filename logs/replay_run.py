@@ -5,6 +5,7 @@
 
 from __future__ import annotations
 
+import functools
 import math
 import platform
 import resource
@@ -44,6 +45,13 @@ GPS_VERTICAL_FACTOR = 1.5
 
 
 def package_versions() -> dict[str, str]:
+    """Versions of Python and the packages a recording depends on (looked up once a process:
+    ``importlib.metadata`` scans the installed distributions, ~5 ms a call)."""
+    return dict(_package_versions())
+
+
+@functools.cache
+def _package_versions() -> dict[str, str]:
     out = {"python": platform.python_version()}
     for pkg in ("fbnav", "numpy", "opencv-python-headless", "pymavlink", "mcap",
                 "mcap-protobuf-support", "foxglove-schemas-protobuf", "pymap3d"):
