@@ -231,7 +231,8 @@ def test_heavily_blurred_frame_is_featureless(world: dict) -> None:
 
 def test_coarser_view_retry_recovers_a_frame_whose_fine_texture_is_gone(world: dict) -> None:
     # a 4 px blur leaves too few inliers at the prior's grid level; one level (sqrt 2) coarser
-    # the ground texture still matches (seeded scene: shot 8 of the module's world)
+    # the ground texture still matches (seeded scene: shot 8 of the module's world; without
+    # contrast equalisation, which alone recovers this frame)
     import dataclasses
 
     from fusion.config import VisionConfig
@@ -240,17 +241,80 @@ def test_coarser_view_retry_recovers_a_frame_whose_fine_texture_is_gone(world: d
     frame = CameraFrame(0.0, cv2.GaussianBlur(s.image, (0, 0), 4.0))
     prior = _prior(s, np.random.default_rng(1))
     off = RobustLocalizer(world["map"], world["camera"],
-                          dataclasses.replace(VisionConfig(), coarser_retry=False))
+                          dataclasses.replace(VisionConfig(), coarser_retry=False,
+                                              retry_ratio_test=0.0, equalize="off"))
     miss = off.locate(frame, prior)
     assert isinstance(miss, NoFix) and miss.reason == NoFixReason.TOO_FEW_INLIERS, miss
     assert "coarser" not in miss.detail
-    fix = world["loc"].locate(frame, prior)
+    coarser = RobustLocalizer(world["map"], world["camera"],
+                              dataclasses.replace(VisionConfig(), retry_ratio_test=0.0,
+                                                  equalize="off"))
+    fix = coarser.locate(frame, prior)
     assert isinstance(fix, VisionFix), fix
     assert math.hypot(*_error(fix, s)[:2]) < 3.0 and _nees(fix, s) < CHI2_3_3SIGMA
-    # when the coarser view fails too, the reason keeps both attempts' details
+    # when every retry fails too, the reason keeps each attempt's detail
     flat = CameraFrame(0.0, cv2.GaussianBlur(s.image, (0, 0), 7.0))
-    both = world["loc"].locate(flat, prior)
-    assert isinstance(both, NoFix) and "on a coarser view" in both.detail, both
+    every = world["loc"].locate(flat, prior)
+    assert isinstance(every, NoFix), every
+    assert "retry (ratio 0.9, equalised)" in every.detail
+    assert "retry (ratio 0.9, equalised, coarser view)" in every.detail
+
+
+def _low_contrast(image: np.ndarray, gain: float) -> np.ndarray:
+    """Grey levels compressed ``1 / gain`` times (a hazy or shadowed frame)."""
+    return (image.astype(np.float32) * gain + 20.0).astype(np.uint8)
+
+
+def test_looser_ratio_retry_recovers_a_frame_with_too_few_unambiguous_matches(world: dict) -> None:
+    # at 8x compressed contrast (no equalisation) shot 4's nearest map descriptors are rarely
+    # 0.8x closer than the second nearest; at the 0.9 retry enough true matches pass
+    import dataclasses
+
+    from fusion.config import VisionConfig
+
+    s = world["shots"][4]
+    frame = CameraFrame(0.0, _low_contrast(s.image, 0.12))
+    prior = _prior(s, np.random.default_rng(1))
+    cfg = dataclasses.replace(VisionConfig(), coarser_retry=False, equalize="off")
+    strict = RobustLocalizer(world["map"], world["camera"],
+                             dataclasses.replace(cfg, retry_ratio_test=0.0))
+    miss = strict.locate(frame, prior)
+    assert isinstance(miss, NoFix) and miss.reason == NoFixReason.TOO_FEW_INLIERS, miss
+    loose = RobustLocalizer(world["map"], world["camera"], cfg)
+    fix = loose.locate(frame, prior)
+    assert isinstance(fix, VisionFix), fix
+    assert math.hypot(*_error(fix, s)[:2]) < 3.0 and _nees(fix, s) < CHI2_3_3SIGMA
+    assert loose.last is not None and loose.last.attempt == "retry (ratio 0.9)"
+    sim = loose.last.similarity
+    assert sim.runner_up_support <= cfg.retry_max_ambiguity * sim.support
+    # a retry must be unique: with no competing MSAC support allowed, the same frame is refused
+    strict_unique = RobustLocalizer(world["map"], world["camera"],
+                                    dataclasses.replace(cfg, retry_max_ambiguity=0.0))
+    refused = strict_unique.locate(frame, prior)
+    assert isinstance(refused, NoFix) and "not unique" in refused.detail, refused
+
+
+def test_contrast_equalisation_finds_more_inliers_in_low_contrast_frames(world: dict) -> None:
+    # 5x compressed grey levels: CLAHE on the rectified view restores the corners ORB's fixed
+    # FAST threshold misses; the map is not equalised (ORB's binary tests are invariant to a
+    # locally monotonic grey-level change)
+    import dataclasses
+
+    from fusion.config import VisionConfig
+
+    cfg = dataclasses.replace(VisionConfig(), coarser_retry=False, retry_ratio_test=0.0,
+                              equalize="clahe")
+    on = RobustLocalizer(world["map"], world["camera"], cfg)
+    off = RobustLocalizer(world["map"], world["camera"], dataclasses.replace(cfg, equalize="off"))
+    gains = []
+    for i, s in enumerate(world["shots"]):
+        frame = CameraFrame(0.0, _low_contrast(s.image, 0.2))
+        prior = _prior(s, np.random.default_rng(100 + i))
+        a, b = on.locate(frame, prior), off.locate(frame, prior)
+        assert isinstance(a, VisionFix), (i, a)
+        assert math.hypot(*_error(a, s)[:2]) < 3.0
+        gains.append(a.quality.inliers / b.quality.inliers if isinstance(b, VisionFix) else math.inf)
+    assert sum(g >= 1.5 for g in gains) >= 8, gains
 
 
 def test_wrong_size_or_type_of_image_is_unreadable(world: dict) -> None:

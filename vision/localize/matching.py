@@ -48,6 +48,9 @@ from vision.localize.solve import Similarity, pixel_ground_size_m, ransac_simila
 FloatArray = NDArray[np.float64]
 IntArray = NDArray[np.intp]
 
+UNIQUENESS_SEPARATION_M = 10.0
+"""How far (m) a competing MSAC hypothesis must move the footprint to count as another
+registration (:attr:`~vision.localize.solve.Similarity.runner_up_support`)."""
 EMPTY_MATCHES = Matches(np.zeros(0, np.intp), np.zeros(0, np.intp), np.zeros(0))
 #: bucket sizes (m) of :func:`~vision.localize.features.match_gated` in the wide and the guided
 #: stage, measured best on the VM (they also set the ratio test's distractor set)
@@ -130,7 +133,8 @@ def match_and_verify(cam_ne: FloatArray, cam_scale: FloatArray, cam_desc: NDArra
             t = clock()
             sim = ransac_similarity(cam_ne[first.query], map_f.ne_m[first.train], tau_of(first),
                                     rng, (m.scale_lo, m.scale_hi), m.yaw_rad + 0.05,
-                                    min_separation_m=max(5.0 * g, 2.0))
+                                    min_separation_m=max(5.0 * g, 2.0),
+                                    runner_up_separation_m=UNIQUENESS_SEPARATION_M)
             timing["msac"] = timing.get("msac", 0.0) + (clock() - t) * 1e3
             if sim is not None and np.count_nonzero(sim.inliers) >= s.min_inliers:
                 break

@@ -27,7 +27,8 @@ FloatArray = NDArray[np.float64]
 class Registration:
     """What the last registration saw (plots, benchmarks, debugging; not part of the fix):
     camera pixels ``uv_px`` and map ground points ``ground_ne_m`` of the matches, the final
-    ``inliers``, the rectification ``gsd_m``, keypoint counts, and stage CPU times (ms)."""
+    ``inliers``, the rectification ``gsd_m``, keypoint counts, stage CPU times (ms), and which
+    ``attempt`` found it (``"first"`` or a retry's name, e.g. ``"retry (ratio 0.9)"``)."""
 
     uv_px: FloatArray
     ground_ne_m: FloatArray
@@ -38,6 +39,7 @@ class Registration:
     similarity: Similarity
     solution: PoseSolution
     timing_ms: dict[str, float] = field(default_factory=dict)
+    attempt: str = "first"
 
 
 @dataclass(frozen=True, slots=True, eq=False)

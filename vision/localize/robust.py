@@ -85,6 +85,7 @@ import time
 from dataclasses import dataclass
 from typing import Any
 
+import cv2
 import numpy as np
 from numpy.typing import NDArray
 
@@ -108,7 +109,12 @@ from vision.localize.features import (
     look_azimuth,
     rectify_gray,
 )
-from vision.localize.matching import SearchMargins, StageSettings, match_and_verify
+from vision.localize.matching import (
+    UNIQUENESS_SEPARATION_M,
+    SearchMargins,
+    StageSettings,
+    match_and_verify,
+)
 from vision.localize.registration import Correspondences, Registration
 from vision.localize.registration import result_as_dict as result_as_dict  # re-export (fbnav locate)
 from vision.localize.solve import (
@@ -153,6 +159,26 @@ class _View:
     feats: Features
     ne: FloatArray  # keypoints on the ground at the prior pose (N, 2)
     rho: FloatArray  # their horizontal range from the prior nadir (N,)
+
+
+@dataclass(frozen=True, slots=True)
+class _Attempt:
+    """One registration attempt: the view ``coarsen`` grid levels coarser than the prior's,
+    equalised or not, matched with Lowe ratio ``ratio``."""
+
+    coarsen: int
+    ratio: float
+    equalize: bool
+    first: bool = False
+    equalize_differs: bool = False  # from the first attempt (named in the reasons)
+
+    @property
+    def name(self) -> str:
+        if self.first:
+            return "first"
+        what = [f"ratio {self.ratio:g}"] + (["equalised"] if self.equalize_differs else []) + \
+            (["coarser view"] if self.coarsen else [])
+        return f"retry ({', '.join(what)})"
 
 
 class RobustLocalizer:
@@ -204,6 +230,8 @@ class RobustLocalizer:
         self._map_gsd_m = geo_map.gsd_m
         self._grids: dict[int, MapFeatureGrid] = {}
         self._detector = self.spec.create(cfg.max_features)
+        self._clahe = (cv2.createCLAHE(cfg.clahe_clip_limit, (8, 8))
+                       if cfg.equalize != "off" else None)
         self.index = index if index is not None else _lookup_index(self)
         self.last: Registration | None = None
 
@@ -302,9 +330,10 @@ class RobustLocalizer:
         return grid
 
     def _view(self, gray: NDArray[np.uint8], prior: LocalizerPrior, coarsen: int,
-              timing: dict[str, float] | None = None) -> _View:
-        """Footprint, level, rectification and detection at the prior pose (stage CPU ms added
-        to ``timing``: footprint, rectify, detect)."""
+              timing: dict[str, float] | None = None, equalize: bool | None = None) -> _View:
+        """Footprint, level, rectification, contrast equalisation (``equalize``; default: unless
+        the config's ``equalize`` is off) and detection at the prior pose (stage CPU ms added to
+        ``timing``: footprint, rectify, detect; the equalisation counts as detection)."""
         cfg, cam, t = self.config, self.camera, time.thread_time()
         R = nav_R_body_from_euler(prior.roll_rad, prior.pitch_rad, prior.yaw_rad)
         ne, h = (prior.north_m, prior.east_m), prior.height_agl_m
@@ -319,7 +348,9 @@ class RobustLocalizer:
         view = rectify_gray(gray, image_from_ground_homography(cam, R, ne, h), poly, grid.gsd_m,
                             8, up)
         t2 = time.thread_time()
-        feats = detect(self.spec, self._detector, view.gray, view.mask)
+        eq = self._clahe is not None if equalize is None else equalize
+        gray_eq = self._clahe.apply(view.gray) if eq and self._clahe is not None else view.gray
+        feats = detect(self.spec, self._detector, gray_eq, view.mask)
         if timing is not None:
             t3 = time.thread_time()
             timing["footprint"] = timing.get("footprint", 0.0) + (t1 - t) * 1e3
@@ -332,35 +363,70 @@ class RobustLocalizer:
         rho = np.hypot(kp_ne[:, 0] - ne[0], kp_ne[:, 1] - ne[1])
         return _View(R, poly, view, grid, feats, kp_ne, rho)
 
+    def _attempts(self, wide: bool) -> list[_Attempt]:
+        """The registration ladder (see :meth:`_register`)."""
+        cfg = self.config
+        always = cfg.equalize == "clahe"
+        out = [_Attempt(0, cfg.ratio_test, always, first=True)]
+        if wide:
+            return out
+        retry_eq = cfg.equalize != "off"
+        loose = max(cfg.ratio_test, cfg.retry_ratio_test) if cfg.retry_ratio_test > 0.0 \
+            else cfg.ratio_test
+        differs = retry_eq != always
+        if loose > cfg.ratio_test or differs:
+            out.append(_Attempt(0, loose, retry_eq, equalize_differs=differs))
+        if cfg.coarser_retry:
+            out.append(_Attempt(1, loose, retry_eq, equalize_differs=differs))
+        return out
+
     def _register(self, gray: NDArray[np.uint8], prior: LocalizerPrior, t_s: float,
                   wide: bool = False) -> VisionFix:
-        """Register at the prior's view level; with ``coarser_retry``, a frame that finds too
-        few inliers is registered once more on a view one grid level (sqrt 2) coarser (the
-        multi-scale fallback: fine texture lost to appearance change often survives at a
-        coarser scale). The retry's stage times are added to the first attempt's."""
+        """Register at the prior's view level. A frame that finds too few inliers is retried
+        (not in ``wide`` mode): on the same view level with the looser ``retry_ratio_test``
+        (appearance change leaves true matches whose nearest map descriptor is barely better
+        than the second) and, with ``equalize = "retry"``, contrast-equalised; then with
+        ``coarser_retry`` on a view one grid level (sqrt 2) coarser (fine texture lost to
+        appearance change often survives at a coarser scale). Retries' stage times are added
+        to the first attempt's; a frame that fails them all reports the first attempt's reason
+        with every attempt's detail."""
         t = time.thread_time()
         overlap = self._check_coverage(prior, strict=not wide)
         timing = {"footprint": _lap(t)}  # coverage check + footprint (+ the view's, below)
-        try:
-            return self._register_at(gray, prior, t_s, overlap, 0, timing)
-        except _Reject as rej:
-            if wide or not self.config.coarser_retry or rej.reason != NoFixReason.TOO_FEW_INLIERS:
-                raise
-            first = rej
-        try:
-            return self._register_at(gray, prior, t_s, overlap, 1, timing)
-        except _Reject as rej:
-            raise _Reject(first.reason, f"{first.detail}; on a coarser view: {rej.detail}",
-                          **first.quality) from None
+        views: dict[tuple[int, bool], _View] = {}
+        first: _Reject | None = None
+        details: list[str] = []
+        for attempt in self._attempts(wide):
+            try:
+                return self._register_at(gray, prior, t_s, overlap, attempt, timing, views)
+            except _Reject as rej:
+                if first is None:
+                    if rej.reason != NoFixReason.TOO_FEW_INLIERS:
+                        raise
+                    first = rej
+                    details.append(rej.detail)
+                else:
+                    details.append(f"{attempt.name}: {rej.detail}")
+        assert first is not None
+        if len(details) == 1:
+            raise first
+        raise _Reject(first.reason, "; ".join(details), **first.quality)
 
     def _register_at(self, gray: NDArray[np.uint8], prior: LocalizerPrior, t_s: float,
-                     overlap: float, coarsen: int, timing: dict[str, float]) -> VisionFix:
-        """One registration on the view ``coarsen`` grid levels coarser than the prior's."""
+                     overlap: float, attempt: _Attempt, timing: dict[str, float],
+                     views: dict[tuple[int, bool], _View] | None = None) -> VisionFix:
+        """One registration ``attempt``; ``views`` caches the detected views by (coarsen,
+        equalize)."""
         cfg = self.config
-        try:
-            v = self._view(gray, prior, coarsen, timing)
-        except _Reject as rej:
-            raise _Reject(rej.reason, rej.detail, valid_overlap=overlap) from None
+        key = (attempt.coarsen, attempt.equalize)
+        v = None if views is None else views.get(key)
+        if v is None:
+            try:
+                v = self._view(gray, prior, attempt.coarsen, timing, attempt.equalize)
+            except _Reject as rej:
+                raise _Reject(rej.reason, rej.detail, valid_overlap=overlap) from None
+            if views is not None:
+                views[key] = v
         m = SearchMargins.of(prior, cfg.search_sigma)
         radius = m.radius(v.rho, prior.height_agl_m) + 3.0 * v.grid.gsd_m
         r = float(radius.max())
@@ -372,19 +438,28 @@ class RobustLocalizer:
             raise _Reject(NoFixReason.FEATURELESS, f"{len(map_f)} map keypoints in the search "
                           "region", valid_overlap=overlap)
         t, msac0 = time.thread_time(), timing.get("msac", 0.0)
-        matches, sim, inl0 = self._match(prior, t_s, v, radius, map_f, m, overlap, timing)
+        matches, sim, inl0 = self._match(prior, t_s, v, radius, map_f, m, overlap, timing,
+                                         attempt.ratio)
+        if not attempt.first and sim.runner_up_support > cfg.retry_max_ambiguity * sim.support:
+            raise _Reject(NoFixReason.INCONSISTENT, f"not unique: a registration more than "
+                          f"{UNIQUENESS_SEPARATION_M:g} m away has "
+                          f"{sim.runner_up_support / sim.support:.2f} of its MSAC support "
+                          f"(retries need <= {cfg.retry_max_ambiguity:g})", matches=len(matches),
+                          valid_overlap=overlap)
         timing["match"] = timing.get("match", 0.0) + _lap(t) - (timing.get("msac", 0.0) - msac0)
-        return self._solve(prior, t_s, v, map_f, matches, sim, inl0, overlap, m, timing)
+        return self._solve(prior, t_s, v, map_f, matches, sim, inl0, overlap, m, timing,
+                           attempt.name)
 
     def _match(self, prior: LocalizerPrior, t_s: float, v: _View, radius: FloatArray,
                map_f: GroundFeatures, m: SearchMargins, overlap: float,
-               timing: dict[str, float]) -> tuple[Matches, Similarity, NDArray[np.bool_]]:
-        """:func:`~vision.localize.matching.match_and_verify` at this view; rejects when no
-        stage verifies."""
+               timing: dict[str, float], ratio: float | None = None,
+               ) -> tuple[Matches, Similarity, NDArray[np.bool_]]:
+        """:func:`~vision.localize.matching.match_and_verify` at this view (Lowe ``ratio``,
+        default the config's); rejects when no stage verifies."""
         cfg = self.config
         rng = np.random.default_rng(np.random.SeedSequence([self.seed, int(abs(t_s) * 1e3)]))
-        s = StageSettings(cfg.ratio_test, cfg.ransac_threshold_px, cfg.min_inliers,
-                          self.coarse_features, self.spec.norm)
+        s = StageSettings(cfg.ratio_test if ratio is None else ratio, cfg.ransac_threshold_px,
+                          cfg.min_inliers, self.coarse_features, self.spec.norm)
         matches, sim, inl = match_and_verify(
             v.ne, v.feats.scale, v.feats.descriptors, v.feats.response, v.rho, radius, map_f,
             v.grid.gsd_m, prior.height_agl_m, self.camera, m, s, rng, timing, time.thread_time)
@@ -398,7 +473,7 @@ class RobustLocalizer:
 
     def _solve(self, prior: LocalizerPrior, t_s: float, v: _View, map_f: GroundFeatures,
                matches: Matches, sim: Similarity, inl: NDArray[np.bool_], overlap: float,
-               m: SearchMargins, timing: dict[str, float]) -> VisionFix:
+               m: SearchMargins, timing: dict[str, float], attempt: str = "first") -> VisionFix:
         """Pixel-space least squares from the similarity's start, inlier re-selection, covariance."""
         cfg, cam, g, h = self.config, self.camera, v.grid.gsd_m, prior.height_agl_m
         t = time.thread_time()
@@ -440,7 +515,8 @@ class RobustLocalizer:
         n_in = int(np.count_nonzero(inl))
         quality: dict[str, Any] = dict(inliers=n_in, matches=n_match, inlier_ratio=n_in / n_match,
                                        reprojection_rms_px=sol.rms_px, valid_overlap=overlap)
-        self.last = Registration(uv, ground, inl, g, len(v.feats), len(map_f), sim, sol, timing)
+        self.last = Registration(uv, ground, inl, g, len(v.feats), len(map_f), sim, sol, timing,
+                                 attempt)
         spread = _min_spread_m(ground[inl])
         if spread < max(4.0 * g, 3.0):
             raise _Reject(NoFixReason.DEGENERATE_GEOMETRY, f"inliers nearly collinear (spread "

@@ -393,6 +393,8 @@ class Similarity:
     t_m: FloatArray
     inliers: NDArray[np.bool_]
     hypotheses: int
+    support: float = math.nan
+    runner_up_support: float = math.nan
 
     def apply(self, ne: FloatArray) -> FloatArray:
         c, s = math.cos(self.angle_rad), math.sin(self.angle_rad)
@@ -412,11 +414,14 @@ def _fit_similarity(z: NDArray[np.complex128], w: NDArray[np.complex128],
     return a, wm - a * zm
 
 
+
+
 def ransac_similarity(src_ne: FloatArray, dst_ne: FloatArray, threshold_m: FloatArray,
                       rng: np.random.Generator, scale_range: tuple[float, float] = (0.75, 1.33),
                       max_rotation_rad: float = math.pi, confidence: float = 0.999,
                       max_hypotheses: int = 2000, batch: int = 256,
-                      min_separation_m: float = 5.0) -> Similarity | None:
+                      min_separation_m: float = 5.0,
+                      runner_up_separation_m: float = 10.0) -> Similarity | None:
     """MSAC over 2-point similarities with per-point thresholds ``threshold_m`` (metres).
 
     Score: ``sum_i min(e_i^2 / tau_i^2, 1)`` (lower is better). Hypotheses whose scale is outside
@@ -424,6 +429,12 @@ def ransac_similarity(src_ne: FloatArray, dst_ne: FloatArray, threshold_m: Float
     standard RANSAC count for ``confidence`` at the best inlier ratio is reached (at most
     ``max_hypotheses``). The winner is refitted by weighted least squares on its inliers twice.
     Returns None when fewer than 2 points or no valid hypothesis.
+
+    Uniqueness: ``support`` is the winner's ``n - score``, ``runner_up_support`` the best
+    support among the tried hypotheses that put the points' centroid more than
+    ``runner_up_separation_m`` from where the winner puts it (0 when there is none) — a
+    runner-up nearly as good as the winner marks a registration that could be a repeated
+    pattern or a coincidental consensus.
     """
     n = len(src_ne)
     if n < 2:
@@ -433,6 +444,9 @@ def ransac_similarity(src_ne: FloatArray, dst_ne: FloatArray, threshold_m: Float
     tau2 = np.asarray(threshold_m, dtype=float) ** 2
     best_score, best = math.inf, None
     needed, tried = max_hypotheses, 0
+    zc = complex(np.mean(z))
+    supports: list[FloatArray] = []
+    centres: list[NDArray[np.complex128]] = []
     lo, hi = scale_range
     cos_max = math.cos(min(max_rotation_rad, math.pi))
     while tried < min(needed, max_hypotheses):
@@ -454,6 +468,8 @@ def ransac_similarity(src_ne: FloatArray, dst_ne: FloatArray, threshold_m: Float
         b = w[i] - a * z[i]
         e2 = np.abs(a[:, None] * z[None, :] + b[:, None] - w[None, :]) ** 2
         score = np.minimum(e2 / tau2[None, :], 1.0).sum(axis=1)
+        supports.append(n - score)
+        centres.append(a * zc + b)
         kbest = int(np.argmin(score))
         if score[kbest] < best_score:
             best_score, best = float(score[kbest]), (complex(a[kbest]), complex(b[kbest]))
@@ -465,10 +481,14 @@ def ransac_similarity(src_ne: FloatArray, dst_ne: FloatArray, threshold_m: Float
     if best is None:
         return None
     a, b = best
+    sup, cen = np.concatenate(supports), np.concatenate(centres)
+    far = np.abs(cen - (a * zc + b)) > runner_up_separation_m
+    runner_up = float(sup[far].max()) if far.any() else 0.0
     inl = np.abs(a * z + b - w) ** 2 < tau2
     for _ in range(2):
         if np.count_nonzero(inl) < 2:
             break
         a, b = _fit_similarity(z[inl], w[inl], 1.0 / tau2[inl])
         inl = np.abs(a * z + b - w) ** 2 < tau2
-    return Similarity(abs(a), math.atan2(a.imag, a.real), np.array([b.real, b.imag]), inl, tried)
+    return Similarity(abs(a), math.atan2(a.imag, a.real), np.array([b.real, b.imag]), inl, tried,
+                      n - best_score, runner_up)
