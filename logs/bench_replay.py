@@ -38,8 +38,10 @@ own key covers the map's content and the extraction settings) through
 ``vision.feature_cache_dir``, instead of extracting map features as frames reach them. The index
 holds the same features the matcher extracts (``tests/test_map_index.py``), and on
 ``demo_procedural`` every recorded message was identical with and without it (only the
-``config`` metadata names the cache folder); loading it costs ~0.25 s of setup and saves ~5 ms of
-localiser per frame. ``feature_index=False`` runs without one (``vision.feature_index = off``).
+``config`` metadata names the cache folder); loading it (with its key's hash over the map's
+pixels) costs ~0.2 s of setup and saved 0.8-2.4 ms of localiser CPU a frame (two alternated
+pairs, load 2; docs/replay.md). ``feature_index=False`` runs without one
+(``vision.feature_index = off``).
 The memory run does not use it (as it was measured).
 
 Memory. Peak RSS is what matters for an hour-long flight, so it is measured on a **one-hour**
