@@ -287,6 +287,17 @@ def test_looser_ratio_retry_recovers_a_frame_with_too_few_unambiguous_matches(wo
     assert loose.last is not None and loose.last.attempt == "retry (ratio 0.9)"
     sim = loose.last.similarity
     assert sim.runner_up_support <= cfg.retry_max_ambiguity * sim.support
+    # a retry's covariance carries retry_covariance_scale, with or without the consistency model
+    from vision.localize.consistency import ConsistentLocalizer
+
+    plain = dataclasses.replace(cfg, retry_covariance_scale=1.0)
+    unscaled = RobustLocalizer(world["map"], world["camera"], plain).locate(frame, prior)
+    assert isinstance(unscaled, VisionFix) and loose.last.covariance_scale == 2.0
+    np.testing.assert_allclose(fix.covariance, 2.0 * unscaled.covariance, rtol=1e-12)
+    corrected = [ConsistentLocalizer(RobustLocalizer(world["map"], world["camera"], c))
+                 .locate(frame, prior) for c in (cfg, plain)]
+    assert all(isinstance(c, VisionFix) for c in corrected)
+    np.testing.assert_allclose(corrected[0].covariance, 2.0 * corrected[1].covariance, rtol=1e-12)
     # a retry must be unique: with no competing MSAC support allowed, the same frame is refused
     strict_unique = RobustLocalizer(world["map"], world["camera"],
                                     dataclasses.replace(cfg, retry_max_ambiguity=0.0))

@@ -119,7 +119,8 @@ class ConsistencyModel:
             cov = self.covariance(sol.covariance_full, ground, sig)
         else:
             cov = self.covariance(sol.covariance_full, ground, None, sol.covariance,
-                                  fix.covariance)
+                                  fix.covariance / getattr(registration, "covariance_scale", 1.0))
+        cov = cov * getattr(registration, "covariance_scale", 1.0)  # a retry's (robust.py)
         return VisionFix(fix.t_s, fix.north_m, fix.east_m, cov, fix.yaw_rad, fix.quality)
 
 

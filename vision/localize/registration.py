@@ -27,8 +27,10 @@ FloatArray = NDArray[np.float64]
 class Registration:
     """What the last registration saw (plots, benchmarks, debugging; not part of the fix):
     camera pixels ``uv_px`` and map ground points ``ground_ne_m`` of the matches, the final
-    ``inliers``, the rectification ``gsd_m``, keypoint counts, stage CPU times (ms), and which
-    ``attempt`` found it (``"first"`` or a retry's name, e.g. ``"retry (ratio 0.9)"``)."""
+    ``inliers``, the rectification ``gsd_m``, keypoint counts, stage CPU times (ms), which
+    ``attempt`` found it (``"first"`` or a retry's name, e.g. ``"retry (ratio 0.9)"``) and the
+    factor its fix covariance was multiplied by for that (``covariance_scale``: the config's
+    ``retry_covariance_scale`` for a retry, else 1; the consistency correction applies it too)."""
 
     uv_px: FloatArray
     ground_ne_m: FloatArray
@@ -40,6 +42,7 @@ class Registration:
     solution: PoseSolution
     timing_ms: dict[str, float] = field(default_factory=dict)
     attempt: str = "first"
+    covariance_scale: float = 1.0
 
 
 @dataclass(frozen=True, slots=True, eq=False)

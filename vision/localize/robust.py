@@ -35,6 +35,18 @@ One frame:
    knows about the attitude.
 8. **Reject** with a reason: too few matches/inliers, degenerate inlier spread, a solution outside
    the search region (``INCONSISTENT``); a failing blurred frame is ``FEATURELESS``.
+9. **Retry ladder** (session 5) for a frame whose first attempt finds too few inliers: the same
+   view level again, contrast-equalised (``equalize``: CLAHE on the rectified camera view, never
+   on the map — ORB's binary tests are invariant to a locally monotonic grey-level change, its
+   fixed FAST threshold is not) and matched with the looser ``retry_ratio_test`` (0.9); then
+   (``coarser_retry``) the same on a view one grid level coarser. Looser matching makes more
+   coincidental registrations, so a retry must also be **unique**: the MSAC's best hypothesis
+   is refused when a hypothesis that puts the footprint more than
+   :data:`~vision.localize.matching.UNIQUENESS_SEPARATION_M` away has more than
+   ``retry_max_ambiguity`` (0.6) of its support. ``Registration.attempt`` says which attempt
+   found a fix. The first attempt is unchanged, so frames that register at once cost nothing
+   more (``equalize = "clahe"`` equalises every first attempt too: more accurate, ~1.6 ms a
+   frame more). Measured on the tuning seeds in ``docs/results.md``.
 
 Relocalisation (``prior.relocalise``, :mod:`vision.localize.reloc`): the ``search_sigma`` box
 of the prior clipped to the map (the whole map when lost) at a ``sqrt(2)`` coarser level, tiled by
@@ -515,8 +527,9 @@ class RobustLocalizer:
         n_in = int(np.count_nonzero(inl))
         quality: dict[str, Any] = dict(inliers=n_in, matches=n_match, inlier_ratio=n_in / n_match,
                                        reprojection_rms_px=sol.rms_px, valid_overlap=overlap)
+        scale = 1.0 if attempt == "first" else cfg.retry_covariance_scale
         self.last = Registration(uv, ground, inl, g, len(v.feats), len(map_f), sim, sol, timing,
-                                 attempt)
+                                 attempt, scale)
         spread = _min_spread_m(ground[inl])
         if spread < max(4.0 * g, 3.0):
             raise _Reject(NoFixReason.DEGENERATE_GEOMETRY, f"inliers nearly collinear (spread "
@@ -526,6 +539,7 @@ class RobustLocalizer:
         else:
             cov = inflate(sol.covariance, attitude_jacobian(cam, uv[inl], ground[inl], sol, S[inl]),
                           sig_a)
+        cov = cov * scale
         off = math.hypot(sol.north_m - prior.north_m, sol.east_m - prior.east_m)
         allowed = m.position_m + 3.0 * math.sqrt(float(cov[0, 0] + cov[1, 1])) + 5.0
         if off > allowed:
