@@ -28,8 +28,8 @@ generator's and the geodesy's source and the numpy/OpenCV/pymap3d versions). The
 checked when written to read back **bit-identical** to the generated map (pixels, corners,
 homographies, NED origin, name and source string), so the replay — and its recording — is the
 same as with the generated map; the report says so (``map_load``, ``map_file``).
-``bench_replay(map_from_file=False)`` generates it in the run as before. The memory run still
-generates the map (as it was measured).
+``bench_replay(map_from_file=False)`` (``fbnav bench replay --generate-map``) generates it in
+the run as before. The memory run still generates the map (as it was measured).
 
 Feature index. Likewise a user prepares a map before flight with ``fbnav map index``; the speed
 run's robust matcher loads the map's feature index built once into ``<cache>/feature-index``
@@ -40,7 +40,7 @@ holds the same features the matcher extracts (``tests/test_map_index.py``), and 
 ``demo_procedural`` every recorded message was identical with and without it (only the
 ``config`` metadata names the cache folder); loading it (with its key's hash over the map's
 pixels) costs ~0.2 s of setup and saved 0.8-2.4 ms of localiser CPU a frame (two alternated
-pairs, load 2; docs/replay.md). ``feature_index=False`` runs without one
+pairs, load 2; docs/replay.md). ``feature_index=False`` (``--no-feature-index``) runs without one
 (``vision.feature_index = off``).
 The memory run does not use it (as it was measured).
 

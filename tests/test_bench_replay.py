@@ -141,3 +141,18 @@ def test_the_bench_feature_index_leaves_every_message_unchanged(tiny: Path, cach
                      if m.topic not in ch.NONDETERMINISTIC_TOPICS])
     # THEN every message is the same
     assert outs[0] == outs[1] and len(outs[0]) > 20
+
+
+def test_cli_runs_the_speed_run_as_before_session_5_on_request(tiny: Path, cache: Path,
+                                                               capsys: pytest.CaptureFixture[str]
+                                                               ) -> None:
+    import json
+
+    from logs.cli import main
+
+    assert main(["bench", "replay", "--scenario", str(tiny), "--cache", str(cache),
+                 "--no-memory", "--generate-map", "--no-feature-index", "--json"]) == 0
+    report = json.loads(capsys.readouterr().out)
+    assert report["map_load"] == "generated" and report["map_file"] is None
+    assert report["feature_index"] is None and "memory" not in report
+    assert report["frames"] == 3

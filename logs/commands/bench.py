@@ -32,6 +32,12 @@ def add_parser(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None
     r.add_argument("--smoother", action="store_true", help="the GTSAM smoother instead of the EKF")
     r.add_argument("--cache", help="scenario cache folder (default $FBNAV_CACHE or "
                    "<tempdir>/fbnav-bench-cache)")
+    r.add_argument("--generate-map", action="store_true",
+                   help="speed run: generate the procedural map in the run instead of loading "
+                   "the copy stored in the cache as four-corner map files (as before session 5)")
+    r.add_argument("--no-feature-index", action="store_true",
+                   help="speed run: extract the map's features in the run instead of loading "
+                   "the feature index prepared once in the cache")
     r.add_argument("--json", action="store_true", help="print JSON")
     r.set_defaults(func=run_replay)
 
@@ -55,7 +61,9 @@ def run_replay(args: argparse.Namespace) -> int:
 
     result = bench_replay(args.scenario, memory=not args.no_memory,
                           memory_duration_s=args.memory_duration, smoother=args.smoother,
-                          cache_dir=args.cache, progress=not args.json)
+                          cache_dir=args.cache, progress=not args.json,
+                          map_from_file=not args.generate_map,
+                          feature_index=not args.no_feature_index)
     if args.json:
         print(json.dumps(result, indent=2))
         return 0
