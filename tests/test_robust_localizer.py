@@ -305,6 +305,35 @@ def test_looser_ratio_retry_recovers_a_frame_with_too_few_unambiguous_matches(wo
     assert isinstance(refused, NoFix) and "not unique" in refused.detail, refused
 
 
+def test_retry_fix_far_from_the_prior_is_refused_but_a_first_attempt_is_not(world: dict) -> None:
+    # shot 1 at 10x compressed contrast registers only at the 0.9 ratio retry; the prior is
+    # 30 m off at 8 m sigma: squared Mahalanobis distance ~ 900 / 64 = 14 > 11.8 (the 3-sigma
+    # 2-DoF gate)
+    import dataclasses
+
+    from fusion.config import VisionConfig
+
+    s = world["shots"][1]
+    frame = CameraFrame(0.0, _low_contrast(s.image, 0.1))
+    far = _prior(s, np.random.default_rng(1), offset_ne=(30.0, 0.0), sigma_m=8.0)
+    cfg = dataclasses.replace(VisionConfig(), coarser_retry=False, equalize="off")
+    refused = RobustLocalizer(world["map"], world["camera"], cfg).locate(frame, far)
+    # the frame's reason stays the first attempt's; the detail says why the retry was refused
+    assert isinstance(refused, NoFix) and refused.reason == NoFixReason.TOO_FEW_INLIERS, refused
+    assert "retry (ratio 0.9): retry fix off the prior" in refused.detail, refused.detail
+    assert "(the 3-sigma 2-DoF gate)" in refused.detail, refused.detail
+    ungated = RobustLocalizer(world["map"], world["camera"],
+                              dataclasses.replace(cfg, retry_prior_gate_sigma=0.0))
+    fix = ungated.locate(frame, far)
+    assert isinstance(fix, VisionFix) and ungated.last is not None, fix
+    assert ungated.last.attempt == "retry (ratio 0.9)" and math.hypot(*_error(fix, s)[:2]) < 3.0
+    # a first-attempt fix of the normal-contrast frame is never gated on the prior
+    first = RobustLocalizer(world["map"], world["camera"], cfg)
+    fix = first.locate(CameraFrame(0.0, s.image), far)
+    assert isinstance(fix, VisionFix) and first.last is not None and first.last.attempt == "first"
+    assert math.hypot(*_error(fix, s)[:2]) < 3.0
+
+
 def test_contrast_equalisation_finds_more_inliers_in_low_contrast_frames(world: dict) -> None:
     # 5x compressed grey levels: CLAHE on the rectified view restores the corners ORB's fixed
     # FAST threshold misses; the map is not equalised (ORB's binary tests are invariant to a

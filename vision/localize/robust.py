@@ -104,6 +104,7 @@ from numpy.typing import NDArray
 from fusion.config import SensorConfig, VisionConfig
 from fusion.errors import InputError
 from fusion.localizer import LocalizerPrior
+from fusion.metrics import chi2_quantile_2dof
 from fusion.rotations import nav_R_body_from_euler, wrap_pi
 from fusion.types import CameraFrame, FixQuality, NoFix, NoFixReason, VisionFix
 from vision.camera import CameraModel
@@ -540,6 +541,15 @@ class RobustLocalizer:
             cov = inflate(sol.covariance, attitude_jacobian(cam, uv[inl], ground[inl], sol, S[inl]),
                           sig_a)
         cov = cov * scale
+        if attempt != "first" and cfg.retry_prior_gate_sigma > 0.0:
+            d = np.array([sol.north_m - prior.north_m, sol.east_m - prior.east_m])
+            d2 = float(d @ np.linalg.solve(prior.covariance_ne + cov[:2, :2], d))
+            # the 2-DoF chi-square quantile of a k-sigma (two-sided 1-D) probability
+            limit = chi2_quantile_2dof(math.erf(cfg.retry_prior_gate_sigma / math.sqrt(2.0)))
+            if not d2 <= limit:
+                raise _Reject(NoFixReason.INCONSISTENT, f"retry fix off the prior: squared "
+                              f"Mahalanobis distance {d2:.1f} > {limit:.1f} (the "
+                              f"{cfg.retry_prior_gate_sigma:g}-sigma 2-DoF gate)", **quality)
         off = math.hypot(sol.north_m - prior.north_m, sol.east_m - prior.east_m)
         allowed = m.position_m + 3.0 * math.sqrt(float(cov[0, 0] + cov[1, 1])) + 5.0
         if off > allowed:
