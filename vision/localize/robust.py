@@ -44,8 +44,10 @@ One frame:
    is refused when a hypothesis that puts the footprint more than
    :data:`~vision.localize.matching.UNIQUENESS_SEPARATION_M` away has more than
    ``retry_max_ambiguity`` (0.6) of its support; and a retry's fix must lie within
-   ``retry_prior_gate_sigma`` (3) sigmas of the prior (2-DoF Mahalanobis distance with both
-   covariances — a refusal, never a pull towards the prior; first attempts are not gated). A
+   ``retry_prior_gate_sigma`` (3) sigmas of the prior (2-DoF Mahalanobis distance with the
+   prior's and the fix's covariance — the matcher's own, before :mod:`~vision.localize.consistency`
+   widens it, so the gate is if anything stricter; a refusal, never a pull towards the prior;
+   first attempts are not gated). A
    retry's covariance is multiplied by ``retry_covariance_scale`` (2: retries were twice as
    overconfident as first attempts on the tuning seeds). ``Registration.attempt`` says which
    attempt found a fix. The first attempt is unchanged, so frames that register at once cost nothing
