@@ -161,6 +161,25 @@ def test_relocalisation_finds_a_lost_aircraft(world: dict) -> None:
     assert isinstance(normal, NoFix)
 
 
+def test_relocalisation_view_is_equalised_only_when_every_attempt_is(world: dict) -> None:
+    # equalize = "retry" equalises the retries of a normal search, not the relocalisation view:
+    # the same fix as with equalisation off; "clahe" equalises it too (a different fix)
+    import dataclasses
+
+    from fusion.config import VisionConfig
+
+    s = world["shots"][0]
+    prior = _prior(s, np.random.default_rng(33), (120.0, -90.0), sigma_m=200.0, relocalise=True)
+    fixes = {mode: RobustLocalizer(world["map"], world["camera"],
+                                   dataclasses.replace(VisionConfig(), equalize=mode))
+             .locate(CameraFrame(0.0, s.image), prior) for mode in ("retry", "off", "clahe")}
+    assert all(isinstance(f, VisionFix) for f in fixes.values()), fixes
+    assert (fixes["retry"].north_m, fixes["retry"].east_m) == (fixes["off"].north_m,
+                                                               fixes["off"].east_m)
+    np.testing.assert_array_equal(fixes["retry"].covariance, fixes["off"].covariance)
+    assert fixes["clahe"].north_m != fixes["off"].north_m
+
+
 def test_exhaustive_relocalisation_agrees_with_the_candidate_shortcut(world: dict) -> None:
     """``reloc_candidates=0`` (every window matched in full) finds the same aircraft."""
     s = world["shots"][2]

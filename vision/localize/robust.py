@@ -350,9 +350,10 @@ class RobustLocalizer:
 
     def _view(self, gray: NDArray[np.uint8], prior: LocalizerPrior, coarsen: int,
               timing: dict[str, float] | None = None, equalize: bool | None = None) -> _View:
-        """Footprint, level, rectification, contrast equalisation (``equalize``; default: unless
-        the config's ``equalize`` is off) and detection at the prior pose (stage CPU ms added to
-        ``timing``: footprint, rectify, detect; the equalisation counts as detection)."""
+        """Footprint, level, rectification, contrast equalisation (``equalize``; default: as a
+        first attempt, i.e. only with the config's ``equalize = "clahe"`` — relocalisation's
+        view) and detection at the prior pose (stage CPU ms added to ``timing``: footprint,
+        rectify, detect; the equalisation counts as detection)."""
         cfg, cam, t = self.config, self.camera, time.thread_time()
         R = nav_R_body_from_euler(prior.roll_rad, prior.pitch_rad, prior.yaw_rad)
         ne, h = (prior.north_m, prior.east_m), prior.height_agl_m
@@ -367,7 +368,7 @@ class RobustLocalizer:
         view = rectify_gray(gray, image_from_ground_homography(cam, R, ne, h), poly, grid.gsd_m,
                             8, up)
         t2 = time.thread_time()
-        eq = self._clahe is not None if equalize is None else equalize
+        eq = cfg.equalize == "clahe" if equalize is None else equalize
         gray_eq = self._clahe.apply(view.gray) if eq and self._clahe is not None else view.gray
         feats = detect(self.spec, self._detector, gray_eq, view.mask)
         if timing is not None:
