@@ -133,6 +133,40 @@ def test_terrain_fixes_get_the_correlated_feature_correction(world) -> None:
     assert grew >= 1
 
 
+def test_a_retry_keeps_its_covariance_scale_over_terrain(world) -> None:
+    # a 0.3 Lowe ratio leaves the first attempt too few matches, so frames register in the
+    # retry (ratio 0.9); its covariance carries retry_covariance_scale through the terrain
+    # solve and the correlated-feature correction, exactly
+    import dataclasses
+
+    from fusion.config import VisionConfig
+    from vision.localize.consistency import DEFAULT_MODEL
+
+    strict = dataclasses.replace(VisionConfig(), ratio_test=0.3)
+    retried = 0
+    for k, s in enumerate(world["shots"][:4]):
+        prior = _prior(s, np.random.default_rng(200 + k))
+        got = {}
+        for scale in (2.0, 1.0):
+            inner = RobustLocalizer(world["map"], world["camera"],
+                                    dataclasses.replace(strict, retry_covariance_scale=scale))
+            tl = TerrainLocalizer(inner, world["terrain"], world["camera"])
+            raw = tl.locate(CameraFrame(0.0, s.slope_image), prior)
+            corrected = ConsistentLocalizer(tl, DEFAULT_MODEL, source=tl).locate(
+                CameraFrame(0.0, s.slope_image), prior)
+            got[scale] = (raw, corrected, inner.last)
+        (raw2, cor2, reg2), (raw1, cor1, _) = got[2.0], got[1.0]
+        if not (isinstance(raw2, VisionFix) and reg2 is not None and reg2.attempt != "first"):
+            continue
+        retried += 1
+        assert isinstance(raw1, VisionFix) and isinstance(cor1, VisionFix)
+        assert isinstance(cor2, VisionFix)
+        assert (raw2.north_m, raw2.east_m) == (raw1.north_m, raw1.east_m)
+        np.testing.assert_allclose(raw2.covariance, 2.0 * raw1.covariance, rtol=1e-12)
+        np.testing.assert_allclose(cor2.covariance, 2.0 * cor1.covariance, rtol=1e-12)
+    assert retried >= 2, retried
+
+
 def test_terrain_localizer_no_fix_paths_and_flat_terrain(world) -> None:
     shots, loc, cam = world["shots"], world["loc"], world["camera"]
     tl = TerrainLocalizer(loc, world["terrain"], cam)

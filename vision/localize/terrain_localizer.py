@@ -210,7 +210,9 @@ class TerrainLocalizer:
         n_in = int(np.count_nonzero(tf.inliers))
         quality = FixQuality(n_in, q.matches, n_in / max(q.matches, 1), tf.solution.rms_px,
                              q.valid_overlap, matcher=self.name)
-        cov = tf.covariance
+        # a retry's registration carries the robust matcher's retry_covariance_scale (robust.py)
+        scale = float(getattr(getattr(self.inner, "last", None), "covariance_scale", 1.0))
+        cov = tf.covariance * scale
         if not (np.all(np.isfinite(cov)) and math.isfinite(tf.north_m + tf.east_m + tf.yaw_rad)):
             return NoFix(t_s, NoFixReason.DEGENERATE_GEOMETRY, "terrain solve is not finite",
                          quality)
@@ -221,7 +223,7 @@ class TerrainLocalizer:
             if off > allowed:
                 return NoFix(t_s, NoFixReason.INCONSISTENT, f"terrain solution {off:.0f} m from "
                              f"the prior, outside the {allowed:.0f} m search region", quality)
-        self.last = TerrainRegistration(tf.solution, g, tf.inliers)
+        self.last = TerrainRegistration(tf.solution, g, tf.inliers, scale)
         return VisionFix(t_s, tf.north_m, tf.east_m, cov, tf.yaw_rad, quality)
 
 
@@ -229,12 +231,14 @@ class TerrainLocalizer:
 class TerrainRegistration:
     """What :class:`TerrainLocalizer` keeps of its last accepted fix (``last``), in the form the
     correlated-feature correction (:class:`~vision.localize.consistency.ConsistentLocalizer`)
-    reads: the terrain solve's ``solution``, every match's map ``ground_ne_m`` (N, 2, NED m) and
-    which are the final ``inliers``."""
+    reads: the terrain solve's ``solution``, every match's map ``ground_ne_m`` (N, 2, NED m),
+    which are the final ``inliers``, and the ``covariance_scale`` of a retry's registration
+    (the robust matcher's ``retry_covariance_scale``; 1 for a first attempt)."""
 
     solution: Any
     ground_ne_m: np.ndarray
     inliers: np.ndarray
+    covariance_scale: float = 1.0
 
 
 class SlopeMonitor:
