@@ -273,7 +273,11 @@ class NoFixReason(enum.StrEnum):
 
 @dataclass(frozen=True, slots=True)
 class FixQuality:
-    """Quality figures of one registration (all optional where a matcher cannot compute them)."""
+    """Quality figures of one registration (all optional where a matcher cannot compute them).
+
+    ``attempt`` names the registration attempt that found a fix (the robust matcher: ``first``
+    or ``retry (...)``, vision/localize/robust.py; retries are less reliable); empty where it
+    does not apply (no fix, or a matcher without retries)."""
 
     inliers: int = 0
     matches: int = 0
@@ -282,6 +286,7 @@ class FixQuality:
     valid_overlap: float = 0.0
     time_ms: float = float("nan")
     matcher: str = ""
+    attempt: str = ""
 
 
 @dataclass(frozen=True, slots=True, eq=False)

@@ -136,6 +136,7 @@ def test_closed_loop_records_every_channel_on_the_autopilot_clock(scenario: Path
     vision_diag = [d for d in decoded(run_a, ch.DIAGNOSTICS) if d["source"] == "vision"]
     assert sorted(d["t_s"] for d in vision_diag) == sorted(f["t_s"] for f in fixes)
     assert sum(f["fused"] for f in fixes) >= 0.8 * len(fixes)
+    assert all(f["attempt"] == "first" or f["attempt"].startswith("retry (") for f in fixes)
     sol = decoded(run_a, ch.NAV_SOLUTION)
     assert {"VISION"} <= {s["mode"] for s in sol}  # the sim denies GPS from 3 s
     fix = next(iter(ch.read_messages(run_a, [ch.NAV_FIX]))).decode()

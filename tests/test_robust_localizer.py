@@ -216,6 +216,7 @@ def test_result_dict_has_everything_locate_json_needs(world: dict) -> None:
                 "time_ms", "status", "reason"):
         assert key in d
     assert d["status"] == "fix" and d["reason"] is None and d["t_s"] == 3.5
+    assert d["attempt"] == "first"  # this frame registers at once
     back = world["map"].ne_from_latlon(d["lat_deg"], d["lon_deg"])
     assert np.allclose(back, [d["north_m"], d["east_m"]], atol=1e-3)
     nofix = result_as_dict(loc.locate(CameraFrame(3.5, np.zeros_like(s.image)), _prior(
@@ -304,6 +305,7 @@ def test_looser_ratio_retry_recovers_a_frame_with_too_few_unambiguous_matches(wo
     assert isinstance(fix, VisionFix), fix
     assert math.hypot(*_error(fix, s)[:2]) < 3.0 and _nees(fix, s) < CHI2_3_3SIGMA
     assert loose.last is not None and loose.last.attempt == "retry (ratio 0.9)"
+    assert fix.quality.attempt == "retry (ratio 0.9)"  # what replay records and locate prints
     sim = loose.last.similarity
     assert sim.runner_up_support <= cfg.retry_max_ambiguity * sim.support
     # a retry's covariance carries retry_covariance_scale, with or without the consistency model

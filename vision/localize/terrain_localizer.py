@@ -209,7 +209,7 @@ class TerrainLocalizer:
             return NoFix(t_s, reason, str(exc), FixQuality(len(g), **base))
         n_in = int(np.count_nonzero(tf.inliers))
         quality = FixQuality(n_in, q.matches, n_in / max(q.matches, 1), tf.solution.rms_px,
-                             q.valid_overlap, matcher=self.name)
+                             q.valid_overlap, matcher=self.name, attempt=q.attempt)
         # a retry's registration carries the robust matcher's retry_covariance_scale (robust.py)
         scale = float(getattr(getattr(self.inner, "last", None), "covariance_scale", 1.0))
         cov = tf.covariance * scale
