@@ -116,8 +116,10 @@ def project_with_jacobian(
     n, e, yaw = (float(v) for v in np.asarray(x, dtype=float))
     g = np.ascontiguousarray(ground_ne_m, dtype=float).reshape(-1, 2)
     N = len(g)
-    up = np.zeros(N) if ground_up_m is None else np.ascontiguousarray(
-        np.broadcast_to(np.asarray(ground_up_m, dtype=float), (N,)))
+    # a writeable copy: a read-only view (broadcast_to) would compile another numba
+    # specialisation of the kernel on first use (seconds, and LLVM's memory, mid-flight)
+    up = np.zeros(N) if ground_up_m is None else np.broadcast_to(
+        np.asarray(ground_up_m, dtype=float), (N,)).copy()
     P = (6 if full else 3) if jacobian else 0
     B, intr, dist, has_dist = _camera_arrays(camera)
     M = np.zeros((4, 3, 3))
