@@ -45,14 +45,15 @@ One frame:
    :data:`~vision.localize.matching.UNIQUENESS_SEPARATION_M` away has more than
    ``retry_max_ambiguity`` (0.6) of its support; and a retry's fix must lie within
    ``retry_prior_gate_sigma`` (3) sigmas of the prior (2-DoF Mahalanobis distance with the
-   prior's and the fix's covariance — the matcher's own, before :mod:`~vision.localize.consistency`
-   widens it, so the gate is if anything stricter; a refusal, never a pull towards the prior;
-   first attempts are not gated). A
-   retry's covariance is multiplied by ``retry_covariance_scale`` (2: retries were twice as
-   overconfident as first attempts on the tuning seeds). ``Registration.attempt`` says which
-   attempt found a fix. The first attempt is unchanged, so frames that register at once cost nothing
-   more (``equalize = "clahe"`` equalises every first attempt too: more accurate, ~1.6 ms a
-   frame more). Measured on the tuning seeds in ``docs/results.md``.
+   prior's and the fix's covariance — the matcher's own, before
+   :mod:`~vision.localize.consistency` widens it, so the gate is if anything stricter; a
+   refusal, never a pull towards the prior; first attempts are not gated). A retry's
+   covariance is multiplied by ``retry_covariance_scale`` (2: retries were twice as
+   overconfident as first attempts on the tuning seeds). ``Registration.attempt`` and
+   ``FixQuality.attempt`` say which attempt found a fix. The first attempt is unchanged, so
+   frames that register at once cost nothing more (``equalize = "clahe"`` equalises every
+   first attempt too: more accurate, ~1.6 ms a frame more). Measured on the tuning seeds in
+   ``docs/results.md``.
 
 Relocalisation (``prior.relocalise``, :mod:`vision.localize.reloc`): the ``search_sigma`` box
 of the prior clipped to the map (the whole map when lost) at a ``sqrt(2)`` coarser level, tiled by
