@@ -370,7 +370,8 @@ class RobustLocalizer:
                             8, up)
         t2 = time.thread_time()
         eq = cfg.equalize == "clahe" if equalize is None else equalize
-        gray_eq = self._clahe.apply(view.gray) if eq and self._clahe is not None else view.gray
+        gray_eq: NDArray[np.uint8] = (np.asarray(self._clahe.apply(view.gray), dtype=np.uint8)
+                                      if eq and self._clahe is not None else view.gray)
         feats = detect(self.spec, self._detector, gray_eq, view.mask)
         if timing is not None:
             t3 = time.thread_time()
