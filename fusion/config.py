@@ -82,6 +82,7 @@ class VisionConfig:
     feature_cache_dir: str = _f("", "folder of map feature indexes (empty: $XDG_CACHE_HOME/fbnav/feature-index, else ~/.cache/fbnav/feature-index)")
     dem: str = _f("", "terrain under the map: GeoTIFF DEM (m AMSL) or builtin:slope?.../builtin:hill?...; empty = flat; see docs/terrain.md")
     consistency: bool = _f(True, "robust matcher: inflate each fix covariance for correlated feature errors (vision/localize/consistency.py, fitted on tuning seeds only; docs/experiments.md); false: the raw solve covariance")
+    odometry: str = _f("gaps", "closed loop: frame-to-frame visual odometry (the camera's displacement between consecutive frames, tracked on the ground texture; vision/odometry.py) fused as a wind measurement so stretches without map fixes drift less — gaps: only on frames that gave no fused fix (costs time only there), always: every frame, off (docs/fusion.md)", choices=("off", "gaps", "always"))
     slope_check: bool = _f(False, "without a DEM, test accepted fixes for a slope the flat ground model cannot explain and warn once (TerrainSlopeWarning; costs a re-solve per fix; docs/terrain.md)")
 
 
@@ -100,6 +101,7 @@ class FilterConfig:
     """EKF settings (owned by the fusion issue)."""
 
     gate_sigma: float = _f(5.0, "innovation gate (Mahalanobis distance)", "sigma", min=1.0, max=100.0)
+    retry_gate_sigma: float = _f(3.0, "innovation gate of a vision fix the matcher found on a retry (FixQuality.attempt other than first): retries make rare false registrations with overconfident covariances, and 3 sigma keeps 98.9 % of honest 2-D fixes (0: gate_sigma; never wider than gate_sigma)", "sigma", min=0.0, max=100.0)
     initial_position_sigma_m: float = _f(10.0, "position sigma at start without GPS", "m", min=0.1, max=10000.0)
     initial_wind_sigma_mps: float = _f(5.0, "wind sigma at start", "m/s", min=0.0, max=50.0)
     initial_heading_bias_sigma_deg: float = _f(5.0, "heading-bias sigma at start", "deg", min=0.0, max=180.0)

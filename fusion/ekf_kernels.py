@@ -190,7 +190,8 @@ def update_position(ekf: KernelHost, model: MeasurementModel) -> UpdateDiagnosti
         return diagnostics(t_s, source, obs, obs_var, innov, innov_var, math.inf, True, False)
     i00, i01, i11 = s11 / det, -s01 / det, s00 / det
     w0, w1 = i00 * y0 + i01 * y1, i01 * y0 + i11 * y1  # S⁻¹ y
-    ratio = (y0 * w0 + y1 * w1) / (ekf.gate_sigma * ekf.gate_sigma)
+    gate = model.gate_sigma or ekf.gate_sigma  # type: ignore[attr-defined]
+    ratio = (y0 * w0 + y1 * w1) / (gate * gate)
     if not ratio <= 1.0:  # NaN never passes
         ratio = finite_or_inf(ratio)
         return diagnostics(t_s, source, obs, obs_var, innov, innov_var, ratio, True, False)
@@ -276,7 +277,8 @@ def update_pose(ekf: KernelHost, model: PoseMeasurement) -> UpdateDiagnostics:
     w0 = i00 * y0 + i01 * y1 + i02 * v2  # S'⁻¹ y'
     w1 = i01 * y0 + i11 * y1 + i12 * v2
     w2 = i02 * y0 + i12 * y1 + i22 * v2
-    ratio = (y0 * w0 + y1 * w1 + v2 * w2) / (ekf.gate_sigma * ekf.gate_sigma)
+    gate = model.gate_sigma or ekf.gate_sigma
+    ratio = (y0 * w0 + y1 * w1 + v2 * w2) / (gate * gate)
     if not ratio <= 1.0:  # NaN never passes
         ratio = finite_or_inf(ratio)
         return diagnostics(t_s, source, obs, obs_var, innov, innov_var, ratio, True, False)

@@ -89,7 +89,7 @@ class FilterpyReference:
         y = model.residual(model.z, model.h(x, u))
         S = H @ kf.P @ H.T + R
         SI = inverse_if_pd(S)
-        ratio = gate_test_ratio(y, SI, self.gate_sigma)
+        ratio = gate_test_ratio(y, SI, getattr(model, "gate_sigma", 0.0) or self.gate_sigma)
         if SI is None or not passes_gate(ratio):
             return diagnostics_record(model.t_s, model.source, model.z, R, y, S, ratio, True, False)
         kf.dim_z = len(model.z)

@@ -14,6 +14,7 @@ order. Inputs are held (zero-order) from their sample time until the next sample
 from __future__ import annotations
 
 import bisect
+import math
 from dataclasses import dataclass, field
 
 from fusion.ekf import Ekf, ProcessInputs
@@ -194,3 +195,29 @@ class Timeline:
             before.pitch_rad + f * (after.pitch_rad - before.pitch_rad),
             wrap_pi(before.yaw_rad + f * wrap_pi(after.yaw_rad - before.yaw_rad)),
         )
+
+    def air_displacement(self, t0_s: float, t1_s: float) -> tuple[float, float, int] | None:
+        """``∫ tas·cos(pitch)·(cos ψ_ahrs, sin ψ_ahrs) dt`` over ``[t0_s, t1_s]`` (m, north/east
+        along the **AHRS** yaw, unscaled, no wind) with the held (zero-order) inputs the filter
+        predicts with, and the number of attitude samples it spans; ``None`` when ``t0_s`` is older
+        than the history or an input is missing in the interval."""
+        if not (self.times[0] <= t0_s < t1_s):
+            return None
+        k = bisect.bisect_right(self.times, t0_s) - 1
+        n_sum = e_sum = 0.0
+        segments, t, last = 0, t0_s, None
+        while t < t1_s:
+            e = self.entries[k]
+            t_next = self.times[k + 1] if k + 1 < len(self.times) else math.inf
+            t_end = min(t_next, t1_s)
+            u = e.held.u
+            if u is None:
+                return None
+            if t_end > t:
+                a = u.tas_mps * math.cos(u.pitch_rad) * (t_end - t)
+                n_sum += a * math.cos(u.yaw_ahrs_rad)
+                e_sum += a * math.sin(u.yaw_ahrs_rad)
+                if e.held.attitude is not last:
+                    segments, last = segments + 1, e.held.attitude
+            t, k = t_end, k + 1
+        return n_sum, e_sum, segments

@@ -12,7 +12,15 @@ from typing import Protocol, runtime_checkable
 
 import numpy as np
 
-from fusion.types import CameraFrame, FloatArray, NoFix, VisionFix, frozen_covariance
+from fusion.types import (
+    AttitudeSample,
+    CameraFrame,
+    FloatArray,
+    FrameMotion,
+    NoFix,
+    VisionFix,
+    frozen_covariance,
+)
 
 
 @dataclass(frozen=True, slots=True, eq=False)
@@ -62,4 +70,33 @@ class Localizer(Protocol):
 
     def locate(self, frame: CameraFrame, prior: LocalizerPrior) -> VisionFix | NoFix:
         """Register ``frame`` against the map around ``prior``."""
+        ...
+
+
+@runtime_checkable
+class Odometer(Protocol):
+    """Anything that turns consecutive frames into the camera's displacement between them.
+
+    Stateful: each call pairs ``frame`` with the previous one it was given and returns a
+    :class:`~fusion.types.FrameMotion` from it, or ``None`` (first frame, frames too far apart,
+    too little texture; ``last_failure`` says which). Never raises for a bad image. ``attitude``
+    is the AHRS attitude at the frame's capture time (uncorrected), ``height_agl_m`` the camera
+    height above the ground (m). Reference implementation: :class:`vision.odometry.FrameOdometer`.
+    """
+
+    name: str
+    last_failure: str
+
+    def measure(self, frame: CameraFrame, attitude: AttitudeSample,
+                height_agl_m: float) -> FrameMotion | None:
+        """The displacement since the previous frame (``None`` when there is none)."""
+        ...
+
+    def remember(self, frame: CameraFrame, attitude: AttitudeSample, height_agl_m: float) -> None:
+        """Keep ``frame`` as the previous one without measuring (cheap; the next call pairs
+        with it)."""
+        ...
+
+    def reset(self) -> None:
+        """Forget the previous frame."""
         ...

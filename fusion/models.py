@@ -51,7 +51,7 @@ from fusion.ekf import INPUT_CORRELATION_S, IX_BIAS, IX_SCALE, STATE_DIM, Proces
 from fusion.errors import InputError
 from fusion.geodesy import LocalTangentPlane
 from fusion.rotations import wrap_pi
-from fusion.types import FloatArray, GpsSample, VisionFix
+from fusion.types import FloatArray, FrameMotion, GpsSample, VisionFix
 
 ASSUMED_HDOP = 2.0
 """HDOP assumed for a GPS sample that reports neither ``h_acc_m`` nor ``hdop`` (conservative)."""
@@ -63,6 +63,7 @@ SOURCE_GPS = "gps"
 SOURCE_GPS_VELOCITY = "gps_velocity"
 SOURCE_VISION_RESET = "vision_reset"
 SOURCE_GPS_RESET = "gps_reset"
+SOURCE_ODOMETRY = "vision_odometry"
 
 
 def _frozen(a: FloatArray) -> FloatArray:
@@ -106,12 +107,16 @@ class MeasurementModel(Protocol):
 
 @dataclass(frozen=True, slots=True, eq=False)
 class PositionMeasurement:
-    """A horizontal position ``z = (north_m, east_m)`` with 2×2 covariance ``R`` (m²)."""
+    """A horizontal position ``z = (north_m, east_m)`` with 2×2 covariance ``R`` (m²).
+
+    ``gate_sigma`` > 0 gates this measurement instead of the filter's own gate (e.g. a matcher's
+    retry fix, ``filter.retry_gate_sigma``); 0: the filter's."""
 
     t_s: float
     source: str
     z: FloatArray
     R: FloatArray
+    gate_sigma: float = 0.0
     position_only: ClassVar[bool] = True
     fast_path: ClassVar[str] = "position"
 
@@ -130,6 +135,7 @@ class PoseMeasurement:
     """Position and true yaw ``z = (north_m, east_m, yaw_rad)`` with a joint 3×3 ``R``.
 
     ``ahrs_yaw_rad`` is the AHRS yaw at the measurement time; ``h = (n, e, ahrs_yaw − bias)``.
+    ``gate_sigma`` as for :class:`PositionMeasurement`.
     """
 
     t_s: float
@@ -137,6 +143,7 @@ class PoseMeasurement:
     z: FloatArray
     R: FloatArray
     ahrs_yaw_rad: float
+    gate_sigma: float = 0.0
     fast_path: ClassVar[str] = "pose"
 
     def h(self, x: FloatArray, u: ProcessInputs | None) -> FloatArray:
@@ -189,10 +196,51 @@ class VelocityMeasurement:
         return np.subtract(z, hx)
 
 
-AnyMeasurement = PositionMeasurement | PoseMeasurement | VelocityMeasurement
+@dataclass(frozen=True, slots=True, eq=False)
+class DisplacementMeasurement:
+    """The camera's horizontal displacement over ``[t_s − dt_s, t_s]`` from visual odometry.
+
+    ``z = (d_n, d_e)`` (m) along the axes of the AHRS yaw at the interval's start
+    (:class:`fusion.types.FrameMotion`). ``air_disp_m`` is the filter's air displacement over the
+    interval along the AHRS yaw, unscaled (:meth:`fusion.history.Timeline.air_displacement`).
+    The true ground displacement is ``s·Rot(ψ_ahrs − b)·air + w·dt``; seen along the AHRS axes it
+    is rotated by ``+b``, so ``h(x) = s·air_disp + Rot(b)·w·dt`` — it observes the wind (and the
+    airspeed scale and heading bias through it), not the position.
+    """
+
+    t_s: float
+    source: str
+    z: FloatArray
+    R: FloatArray
+    air_disp_m: FloatArray
+    dt_s: float
+
+    def h(self, x: FloatArray, u: ProcessInputs | None) -> FloatArray:
+        c, s = math.cos(x[IX_BIAS]), math.sin(x[IX_BIAS])
+        wn, we = x[2] * self.dt_s, x[3] * self.dt_s
+        a = self.air_disp_m * x[IX_SCALE]
+        return np.array([a[0] + c * wn - s * we, a[1] + s * wn + c * we])
+
+    def jacobian(self, x: FloatArray, u: ProcessInputs | None) -> FloatArray:
+        c, s = math.cos(x[IX_BIAS]), math.sin(x[IX_BIAS])
+        dt, wn, we = self.dt_s, x[2], x[3]
+        H = np.zeros((2, STATE_DIM))
+        H[0, 2], H[0, 3] = c * dt, -s * dt
+        H[1, 2], H[1, 3] = s * dt, c * dt
+        H[0, IX_BIAS] = (-s * wn - c * we) * dt
+        H[1, IX_BIAS] = (c * wn - s * we) * dt
+        H[0, IX_SCALE], H[1, IX_SCALE] = self.air_disp_m[0], self.air_disp_m[1]
+        return H
+
+    def residual(self, z: FloatArray, hx: FloatArray) -> FloatArray:
+        return np.subtract(z, hx)
+
+
+AnyMeasurement = PositionMeasurement | PoseMeasurement | VelocityMeasurement | DisplacementMeasurement
 
 _NEW = object.__new__
-_PM_SET = tuple(getattr(PositionMeasurement, f).__set__ for f in ("t_s", "source", "z", "R"))
+_PM_SET = tuple(getattr(PositionMeasurement, f).__set__
+                for f in ("t_s", "source", "z", "R", "gate_sigma"))
 
 
 def position_measurement(t_s: float, source: str, z: FloatArray, R: FloatArray) -> PositionMeasurement:
@@ -202,11 +250,12 @@ def position_measurement(t_s: float, source: str, z: FloatArray, R: FloatArray) 
     (``fbnav bench filter``); ``tests/test_ekf_split.py`` checks both give equal fields.
     """
     m = _NEW(PositionMeasurement)
-    st, ss, sz, sr = _PM_SET
+    st, ss, sz, sr, sg = _PM_SET
     st(m, t_s)
     ss(m, source)
     sz(m, z)
     sr(m, R)
+    sg(m, 0.0)
     return m
 
 
@@ -314,3 +363,41 @@ def gps_velocity_measurement(
     if input_cov is not None:
         R = R + np.asarray(input_cov, dtype=float)
     return VelocityMeasurement(sample.t_s, SOURCE_GPS_VELOCITY, _frozen(z), _frozen(R))
+
+
+def displacement_measurement(
+    motion: FrameMotion,
+    air: tuple[float, float, int],
+    input_cov: FloatArray,
+    yaw_sigma_rad: float,
+    height_agl_m: float,
+    height_sigma_m: float,
+) -> DisplacementMeasurement:
+    """The visual odometry's displacement as a measurement, with the noise its prediction adds.
+
+    ``air`` is :meth:`fusion.history.Timeline.air_displacement` over the motion's interval.
+    ``R`` = the odometer's image-measurement covariance, plus:
+
+    - ``dt² · input_cov``: the airspeed and AHRS yaw noise in the predicted air displacement —
+      pass :func:`input_velocity_covariance` times :func:`correlated_inflation` (those errors
+      are correlated over ``τ``, so consecutive displacements must not average them away, as
+      for the GPS velocity);
+    - ``(|d| σ_yaw)²`` across the displacement: the start frame's AHRS yaw noise, which orients
+      it;
+    - ``d dᵀ (σ_h / h)²``: the height's relative error scales the whole displacement (a baro
+      error is constant, so the navigator corrects the height from the vision fixes and passes
+      what is left as ``height_sigma_m``).
+    """
+    n_air, e_air, _ = air
+    dt = motion.t_s - motion.t0_s
+    z = np.array([motion.d_north_m, motion.d_east_m])
+    a = np.array([n_air, e_air])
+    R = np.array(motion.covariance, dtype=float, copy=True) + dt * dt * np.asarray(input_cov)
+    norm = math.hypot(z[0], z[1])
+    if norm > 0.0:
+        across = np.array([-z[1], z[0]]) / norm
+        R += np.outer(across, across) * (norm * yaw_sigma_rad) ** 2
+    R += np.outer(z, z) * (height_sigma_m / height_agl_m) ** 2
+    R = 0.5 * (R + R.T)
+    return DisplacementMeasurement(motion.t_s, SOURCE_ODOMETRY, _frozen(z), _frozen(R),
+                                   _frozen(a), dt)

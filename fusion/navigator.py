@@ -32,6 +32,16 @@ Frames: with a localiser, each frame's search prior is the filter's prediction a
 capture time (closed loop); the fix is fused **at that time** (state history and re-propagation,
 see :mod:`fusion.history`), and ``relocalise`` is set when ``eph_m > config.filter.lost_eph_m``.
 
+A fix the matcher found on a retry (``FixQuality.attempt`` other than ``first``) is gated at
+``filter.retry_gate_sigma`` instead of ``filter.gate_sigma``.
+
+Visual odometry: with an ``odometer`` (:class:`~fusion.localizer.Odometer`), frames are also
+paired with the previous frame — only those without a fused fix when
+``config.vision.odometry == "gaps"``, every frame with ``"always"`` — and the displacement is
+fused at the frame's capture time as a :class:`~fusion.models.DisplacementMeasurement` (it
+observes the wind). Its height above ground is the baro height corrected by the mean offset of
+the last fused fixes' solved heights (:meth:`Navigator.odometry_height`). docs/fusion.md.
+
 Modes (:class:`~fusion.types.NavMode`), evaluated at the newest sample time ``t``:
 
 - ``LOST``           ``eph_m > config.filter.lost_eph_m`` (takes precedence);
@@ -76,12 +86,13 @@ from fusion.errors import InputError, OutOfOrderError
 from fusion.gating import RejectedMeasurement, RejectionMonitor
 from fusion.geodesy import LocalTangentPlane
 from fusion.history import AirEvent, HeldInputs, PositionReset, Timeline
-from fusion.localizer import Localizer, LocalizerPrior
+from fusion.localizer import Localizer, LocalizerPrior, Odometer
 from fusion.models import (
     SOURCE_GPS,
     SOURCE_VISION,
     MeasurementModel,
     correlated_inflation,
+    displacement_measurement,
     gps_horizontal_sigma_m,
     gps_position_measurement,
     gps_velocity_measurement,
@@ -94,6 +105,7 @@ from fusion.types import (
     AttitudeSample,
     CameraFrame,
     FloatArray,
+    FrameMotion,
     GpsSample,
     NavMode,
     NavSolution,
@@ -106,6 +118,13 @@ from fusion.types import (
 
 DIAGNOSTICS_QUEUE = 100000
 """Undrained diagnostics records kept (oldest dropped first)."""
+HEIGHT_OFFSET_WINDOW = 50
+"""Vision fixes whose solved height (baro height − solved height) make the odometry's height
+correction (their mean)."""
+HEIGHT_OFFSET_FIXES_PER_SAMPLE = 5.0
+"""Consecutive fixes counted as one independent height sample (their errors are correlated)."""
+HEIGHT_OFFSET_FLOOR_M = 0.3
+"""The corrected height's 1-sigma never goes below this (flat-ground model error)."""
 
 
 # --------------------------------------------------------------------------------------------------
@@ -231,7 +250,8 @@ class Navigator:
 
     ``ltp`` is the map's local tangent plane (GPS lat/lon are converted into it and solutions out
     of it); ``ground_elevation_amsl_m`` turns the baro altitude into the camera height above the
-    (flat) ground for the localiser's prior. ``shadow`` runs the GPS-free second estimate;
+    (flat) ground for the localiser's prior. ``odometer`` adds visual odometry (module doc;
+    ``None``: off, whatever ``config.vision.odometry`` says). ``shadow`` runs the GPS-free second estimate;
     ``fuse_gps_velocity`` fuses GPS ground velocity when samples carry it;
     ``fuse_at_capture_time=False`` fuses fixes as if taken on arrival (for comparison only);
     ``history_s`` bounds the state history (default: 2 × the replay latency + 1 s, at least 3 s).
@@ -244,6 +264,7 @@ class Navigator:
         localizer: Localizer | None,
         ground_elevation_amsl_m: float,
         *,
+        odometer: Odometer | None = None,
         shadow: bool = False,
         fuse_gps_velocity: bool = True,
         fuse_at_capture_time: bool = True,
@@ -253,6 +274,8 @@ class Navigator:
             raise InputError(f"navigator: ground elevation {ground_elevation_amsl_m} m not finite")
         if localizer is not None and not isinstance(localizer, Localizer):
             raise InputError(f"navigator: {type(localizer).__name__} is not a Localizer")
+        if odometer is not None and not isinstance(odometer, Odometer):
+            raise InputError(f"navigator: {type(odometer).__name__} is not an Odometer")
         if history_s is None:
             history_s = max(3.0, 2.0 * config.replay.processing_latency_s + 1.0)
         if not (math.isfinite(history_s) and history_s > 0.0):
@@ -260,6 +283,9 @@ class Navigator:
         self.config = config
         self.ltp = ltp
         self.localizer = localizer
+        self.odometer = odometer
+        self.last_motion: FrameMotion | None = None
+        self._height_offsets: deque[float] = deque(maxlen=HEIGHT_OFFSET_WINDOW)
         self.ground_elevation_amsl_m = float(ground_elevation_amsl_m)
         self.shadow_enabled = shadow
         self.fuse_gps_velocity = fuse_gps_velocity
@@ -276,6 +302,7 @@ class Navigator:
         self._last_gps_velocity_s = -math.inf
         self._last_vision_yaw_s = -math.inf
         self._last_vision_fix_s = -math.inf
+        self._last_odometry_s = -math.inf
         f = config.filter
         self._fix_scale = FixNoiseScale(f.adaptive_fix_window, f.adaptive_fix_max_scale,
                                         min(10, f.adaptive_fix_window)) \
@@ -446,14 +473,23 @@ class Navigator:
 
     def _push_frame(self, frame: CameraFrame) -> None:
         self._check_order("frame", frame.t_s)
-        if self._main is None or self.localizer is None:
+        if self._main is None:
             self._last_t["frame"] = frame.t_s
+            if self.odometer is not None:
+                self.odometer.reset()
             return
-        result = self.localizer.locate(frame, self.search_prior(frame.t_s))
+        fused = self._locate(frame) if self.localizer is not None else False
         self._last_t["frame"] = frame.t_s
+        if self.odometer is not None:
+            self._odometry(frame, measure=not fused or self.config.vision.odometry == "always")
+
+    def _locate(self, frame: CameraFrame) -> bool:
+        """Locate the frame and fuse its fix; whether a fix was fused."""
+        assert self._main is not None and self.localizer is not None
+        result = self.localizer.locate(frame, self.search_prior(frame.t_s))
         self.last_localizer_result = result
         if isinstance(result, NoFix):
-            return
+            return False
         if not isinstance(result, VisionFix) or result.t_s != frame.t_s:
             raise InputError(
                 f"localiser {self.localizer.name}: answer for frame t={frame.t_s} s is not a "
@@ -478,10 +514,74 @@ class Navigator:
         model = vision_fix_measurement(result, att.yaw_rad, yaw_var, fix_inflation * scale)
         if t_fuse != model.t_s:
             model = replace(model, t_s=t_fuse)
+        retry_gate = self.config.filter.retry_gate_sigma
+        if retry_gate > 0.0 and result.quality.attempt not in ("", "first"):
+            model = replace(model, gate_sigma=min(retry_gate, self.config.filter.gate_sigma))
         records = self._main.fuse(model)
         if self._fix_scale is not None:
             self._fix_scale.add(records[0], scale)
         self._diagnostics.extend(records)
+        if self._shadow is not None:
+            self._shadow.fuse(model)
+        if records[0].fused and result.height_agl_m is not None:
+            baro = self._baro_height_at(frame.t_s)
+            if baro is not None:
+                self._height_offsets.append(baro - result.height_agl_m)
+        return records[0].fused
+
+    def _baro_height_at(self, t_s: float) -> float | None:
+        assert self._main is not None
+        _, _, held, _ = self._main.timeline.state_at(t_s)
+        if held.air is None:
+            return None
+        return held.air.sample.alt_amsl_m - self.ground_elevation_amsl_m
+
+    def odometry_height(self, t_s: float) -> tuple[float, float] | None:
+        """The camera height above ground for the odometry's scale at ``t_s`` and its 1-sigma (m):
+        the baro height minus the mean offset of the last fused vision fixes' solved heights
+        (:data:`HEIGHT_OFFSET_WINDOW`), or the baro height ± ``sensors.height_sigma_m`` without
+        any; ``None`` before air data."""
+        baro = self._baro_height_at(t_s)
+        if baro is None:
+            return None
+        offsets = self._height_offsets
+        if not offsets:
+            return baro, self.config.sensors.height_sigma_m
+        mean = sum(offsets) / len(offsets)
+        var = sum((o - mean) ** 2 for o in offsets) / max(len(offsets) - 1, 1)
+        n_eff = max(len(offsets) / HEIGHT_OFFSET_FIXES_PER_SAMPLE, 1.0)
+        sigma = math.sqrt(var / n_eff + HEIGHT_OFFSET_FLOOR_M**2)
+        return baro - mean, min(sigma, self.config.sensors.height_sigma_m)
+
+    def _odometry(self, frame: CameraFrame, measure: bool) -> None:
+        """Pair the frame with the previous one and fuse the displacement at its capture time
+        (``measure=False``: only keep the frame for the next pair)."""
+        assert self._main is not None and self.odometer is not None
+        tl = self._main.timeline
+        att = tl.attitude_at(frame.t_s)
+        height = self.odometry_height(frame.t_s)
+        if att is None or height is None or not height[0] > 0.0:
+            self.odometer.reset()
+            return
+        if not measure:
+            self.odometer.remember(frame, att, height[0])
+            self.last_motion = None
+            return
+        motion = self.odometer.measure(frame, att, height[0])
+        self.last_motion = motion
+        if motion is None:
+            return
+        air = tl.air_displacement(motion.t0_s, motion.t_s)
+        _, _, held, _ = tl.state_at(motion.t_s)
+        if air is None or held.u is None:
+            return
+        inflation = correlated_inflation(motion.t_s - self._last_odometry_s, self._tau_s)
+        self._last_odometry_s = motion.t_s
+        input_cov = inflation * input_velocity_covariance(held.u, self.config.sensors)
+        model = displacement_measurement(motion, air, input_cov,
+                                         math.radians(self.config.sensors.yaw_sigma_deg),
+                                         height[0], height[1])
+        self._diagnostics.extend(self._main.fuse(model))
         if self._shadow is not None:
             self._shadow.fuse(model)
 

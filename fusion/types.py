@@ -297,7 +297,9 @@ class VisionFix:
     ``north_m``/``east_m`` locate the camera (= aircraft) in the map's NED frame. ``yaw_rad`` is the
     solved body yaw (``None`` when the matcher does not solve it). ``covariance`` is 3×3 over
     ``(north_m, east_m, yaw_rad)`` in m², m·rad, rad² when yaw is solved, otherwise 2×2 over
-    ``(north_m, east_m)``.
+    ``(north_m, east_m)``. ``height_agl_m`` is the camera height above the ground the registration
+    solved (m; ``None`` when the matcher takes the baro height as given) — the navigator uses it to
+    correct the baro height of the visual odometry's scale.
     """
 
     t_s: float
@@ -306,10 +308,12 @@ class VisionFix:
     covariance: FloatArray
     yaw_rad: float | None = None
     quality: FixQuality = field(default_factory=FixQuality)
+    height_agl_m: float | None = None
 
     def __post_init__(self) -> None:
         _check_finite(
-            "vision fix", t_s=self.t_s, north_m=self.north_m, east_m=self.east_m, yaw_rad=self.yaw_rad
+            "vision fix", t_s=self.t_s, north_m=self.north_m, east_m=self.east_m, yaw_rad=self.yaw_rad,
+            height_agl_m=self.height_agl_m,
         )
         n = 2 if self.yaw_rad is None else 3
         object.__setattr__(
@@ -331,6 +335,38 @@ class NoFix:
     detail: str = ""
     quality: FixQuality = field(default_factory=FixQuality)
 
+
+
+@dataclass(frozen=True, slots=True, eq=False)
+class FrameMotion:
+    """The camera's horizontal displacement between two frames (frame-to-frame visual odometry).
+
+    From the frame captured at ``t0_s`` to the one captured at ``t_s`` (s, ``t0_s < t_s``):
+    ``d_north_m``/``d_east_m`` in metres along the local NED axes **as the AHRS yaw at ``t0_s``
+    defines them** (no heading-bias correction: a bias ``b``, true yaw = AHRS yaw − b, rotates the
+    true displacement by ``+b``). ``covariance`` 2×2 (m²) holds the image-measurement error only
+    (the AHRS yaw noise and the height's scale error are added by the filter's measurement model).
+    ``tracks``/``inliers`` count the tracked corners and the pose solve's inliers, ``rms_px`` its
+    reprojection RMS.
+    """
+
+    t0_s: float
+    t_s: float
+    d_north_m: float
+    d_east_m: float
+    covariance: FloatArray
+    tracks: int = 0
+    inliers: int = 0
+    rms_px: float = float("nan")
+
+    def __post_init__(self) -> None:
+        _check_finite("frame motion", t0_s=self.t0_s, t_s=self.t_s, d_north_m=self.d_north_m,
+                      d_east_m=self.d_east_m)
+        if not self.t0_s < self.t_s:
+            raise InvalidSampleError(f"frame motion: t0_s {self.t0_s} must precede t_s {self.t_s}")
+        object.__setattr__(
+            self, "covariance", frozen_covariance("frame motion", "covariance", self.covariance, (2, 2))
+        )
 
 # --------------------------------------------------------------------------------------------------
 # Navigator outputs

@@ -94,6 +94,7 @@ from logs.replay_run import (
 from logs.video import FrameReport, UnreadableFrame, open_frame_source
 from vision.camera import CameraModel, load_camera
 from vision.maps import GeoMap, load_map
+from vision.odometry import FrameOdometer, OdometryParams
 
 if TYPE_CHECKING:  # gtsam (~40 MB resident) is imported only when the smoother is built
     from fusion.smoother import FixedLagSmootherNavigator
@@ -312,7 +313,16 @@ def replay(inputs: ReplayInputs, config: FbnavConfig, out: str | Path, *,
         nav = FixedLagSmootherNavigator(config, ltp, ground_m, None if open_loop else loc)
         notes.append(f"navigator: GTSAM fixed-lag smoother (lag {config.smoother.lag_s:g} s)")
     else:
-        nav = Navigator(config, ltp, None if open_loop else loc, ground_m)
+        odometer = None
+        if config.vision.odometry != "off" and loc is not None and not open_loop:
+            assert camera is not None
+            odometer = FrameOdometer(camera, OdometryParams(
+                attitude_sigma_rad=math.radians(config.sensors.attitude_sigma_deg)))
+            notes.append(f"visual odometry: frame-to-frame displacements fused "
+                         f"(vision.odometry = {config.vision.odometry})")
+        nav = Navigator(config, ltp, None if open_loop else loc, ground_m, odometer=odometer)
+    if config.vision.odometry != "off" and config.smoother.enabled:
+        notes.append("visual odometry: not used by the smoother (EKF navigator only)")
     dr = Navigator(config, ltp, None, ground_m) if (loc is not None and not open_loop) else None
     log_prior = LogPrior(ltp, config, ground_m) if (open_loop and loc is not None) else None
 

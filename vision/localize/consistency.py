@@ -121,7 +121,8 @@ class ConsistencyModel:
             cov = self.covariance(sol.covariance_full, ground, None, sol.covariance,
                                   fix.covariance / getattr(registration, "covariance_scale", 1.0))
         cov = cov * getattr(registration, "covariance_scale", 1.0)  # a retry's (robust.py)
-        return VisionFix(fix.t_s, fix.north_m, fix.east_m, cov, fix.yaw_rad, fix.quality)
+        return VisionFix(fix.t_s, fix.north_m, fix.east_m, cov, fix.yaw_rad, fix.quality,
+                         fix.height_agl_m)
 
 
 def inflation(alpha: float, fraction: float) -> float:

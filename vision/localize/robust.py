@@ -283,7 +283,8 @@ class RobustLocalizer:
         q = fix.quality
         return VisionFix(fix.t_s, fix.north_m, fix.east_m, fix.covariance, fix.yaw_rad,
                          FixQuality(q.inliers, q.matches, q.inlier_ratio, q.reprojection_rms_px,
-                                    q.valid_overlap, _lap(t0), self.name, q.attempt))
+                                    q.valid_overlap, _lap(t0), self.name, q.attempt),
+                         fix.height_agl_m)
 
     def correspondences(self, frame: CameraFrame, prior: LocalizerPrior) -> Correspondences:
         """Locate ``frame`` (as :meth:`locate`) and return the final inliers' pixel <-> ground
@@ -565,7 +566,8 @@ class RobustLocalizer:
             raise _Reject(NoFixReason.INCONSISTENT, f"solution {off:.0f} m from the prior, outside "
                           f"the {allowed:.0f} m search region", **quality)
         return VisionFix(t_s, sol.north_m, sol.east_m, cov, wrap_pi(sol.yaw_rad),
-                         FixQuality(**quality, matcher=self.name, attempt=attempt))
+                         FixQuality(**quality, matcher=self.name, attempt=attempt),
+                         float(sol.height_agl_m) if cfg.refine_attitude else None)
 
     def _check_coverage(self, prior: LocalizerPrior, strict: bool) -> float:
         """Valid share of the prior footprint (24×24 image samples inside the horizon cut)."""
