@@ -101,6 +101,7 @@ class FilterConfig:
     """EKF settings (owned by the fusion issue)."""
 
     gate_sigma: float = _f(5.0, "innovation gate (Mahalanobis distance)", "sigma", min=1.0, max=100.0)
+    odometry_gate_sigma: float = _f(3.0, "innovation gate of a visual-odometry displacement (vision.odometry): tracks on weak texture (a map gap's smooth render, a horizon in a steep bank) can be biased together, which their own covariance cannot show; odometry comes every frame, so a tight gate costs little (0: gate_sigma; never wider than gate_sigma)", "sigma", min=0.0, max=100.0)
     retry_gate_sigma: float = _f(3.0, "innovation gate of a vision fix the matcher found on a retry (FixQuality.attempt other than first): retries make rare false registrations with overconfident covariances, and 3 sigma keeps 98.9 % of honest 2-D fixes (0: gate_sigma; never wider than gate_sigma)", "sigma", min=0.0, max=100.0)
     initial_position_sigma_m: float = _f(10.0, "position sigma at start without GPS", "m", min=0.1, max=10000.0)
     initial_wind_sigma_mps: float = _f(5.0, "wind sigma at start", "m/s", min=0.0, max=50.0)

@@ -205,7 +205,8 @@ class DisplacementMeasurement:
     interval along the AHRS yaw, unscaled (:meth:`fusion.history.Timeline.air_displacement`).
     The true ground displacement is ``s·Rot(ψ_ahrs − b)·air + w·dt``; seen along the AHRS axes it
     is rotated by ``+b``, so ``h(x) = s·air_disp + Rot(b)·w·dt`` — it observes the wind (and the
-    airspeed scale and heading bias through it), not the position.
+    airspeed scale and heading bias through it), not the position. ``gate_sigma`` as for
+    :class:`PositionMeasurement` (``filter.odometry_gate_sigma``).
     """
 
     t_s: float
@@ -214,6 +215,7 @@ class DisplacementMeasurement:
     R: FloatArray
     air_disp_m: FloatArray
     dt_s: float
+    gate_sigma: float = 0.0
 
     def h(self, x: FloatArray, u: ProcessInputs | None) -> FloatArray:
         c, s = math.cos(x[IX_BIAS]), math.sin(x[IX_BIAS])
@@ -372,6 +374,7 @@ def displacement_measurement(
     yaw_sigma_rad: float,
     height_agl_m: float,
     height_sigma_m: float,
+    gate_sigma: float = 0.0,
 ) -> DisplacementMeasurement:
     """The visual odometry's displacement as a measurement, with the noise its prediction adds.
 
@@ -400,4 +403,4 @@ def displacement_measurement(
     R += np.outer(z, z) * (height_sigma_m / height_agl_m) ** 2
     R = 0.5 * (R + R.T)
     return DisplacementMeasurement(motion.t_s, SOURCE_ODOMETRY, _frozen(z), _frozen(R),
-                                   _frozen(a), dt)
+                                   _frozen(a), dt, gate_sigma)

@@ -578,9 +578,11 @@ class Navigator:
         inflation = correlated_inflation(motion.t_s - self._last_odometry_s, self._tau_s)
         self._last_odometry_s = motion.t_s
         input_cov = inflation * input_velocity_covariance(held.u, self.config.sensors)
+        f = self.config.filter
+        gate = min(f.odometry_gate_sigma, f.gate_sigma) if f.odometry_gate_sigma > 0.0 else 0.0
         model = displacement_measurement(motion, air, input_cov,
                                          math.radians(self.config.sensors.yaw_sigma_deg),
-                                         height[0], height[1])
+                                         height[0], height[1], gate)
         self._diagnostics.extend(self._main.fuse(model))
         if self._shadow is not None:
             self._shadow.fuse(model)

@@ -216,6 +216,7 @@ class FakeOdometer:
     last_failure: str = ""
     calls: list[float] = field(default_factory=list)
     remembered: list[float] = field(default_factory=list)
+    outliers: dict[int, tuple[float, float]] = field(default_factory=dict)  # call index -> offset
 
     def __post_init__(self) -> None:
         self.rng = np.random.default_rng(self.seed)
@@ -239,6 +240,7 @@ class FakeOdometer:
         n1, e1, _ = self.truth.at(frame.t_s)
         d = _rot(prev[1] - yaw0) @ np.array([n1 - n0, e1 - e0])
         d = d + self.sigma_m * self.rng.standard_normal(2)
+        d = d + np.asarray(self.outliers.get(len(self.calls) - 1, (0.0, 0.0)))
         return FrameMotion(prev[0], frame.t_s, float(d[0]), float(d[1]),
                            np.eye(2) * self.sigma_m**2)
 
@@ -305,6 +307,21 @@ def test_gaps_mode_measures_only_frames_without_a_fused_fix(mode: str) -> None:
         # THEN "gaps" pairs only the outage's frames and keeps the others for the next pair
         assert np.all((calls >= 30.0) & (calls < 40.0)) and len(calls) == 50
         assert len(odo.remembered) == len(flight.frames) - 50
+
+
+def test_an_odometry_outlier_is_rejected_by_its_3_sigma_gate_and_logged() -> None:
+    # GIVEN odometry with a 2 m error on one pair (call 400, t = 80 s), no fixes after 5 s
+    flight = racetrack(3, 100.0, frame_hz=5.0)
+    odo = FakeOdometer(flight.truth, seed=4, outliers={400: (2.0, 0.0)})
+    nav = make_nav(None, odometer=odo)
+    fly(nav, flight, gps_until_s=GPS_FREE_AFTER_S)
+    records = [d for d in nav.diagnostics() if d.source == "vision_odometry"]
+    # THEN that pair is rejected (test ratio against the 3-sigma gate above 1) and logged ...
+    bad = [d for d in records if abs(d.t_s - odo.calls[400]) < 1e-9]
+    assert len(bad) == 1 and bad[0].rejected and not bad[0].fused and bad[0].test_ratio > 1.0
+    # ... while nearly all honest pairs pass (3 sigma keeps 98.9 % of a 2-D Gaussian)
+    honest = [d for d in records if d is not bad[0]]
+    assert np.mean([d.fused for d in honest]) > 0.97
 
 
 def test_navigator_refuses_an_object_that_is_not_an_odometer() -> None:
