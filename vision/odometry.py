@@ -49,7 +49,7 @@ import cv2
 import numpy as np
 from numpy.typing import NDArray
 
-from fusion.errors import InputError
+from fusion.errors import InputError, InvalidSampleError
 from fusion.rotations import nav_R_body_from_euler
 from fusion.types import AttitudeSample, CameraFrame, FrameMotion
 from vision.camera import CameraModel
@@ -245,17 +245,19 @@ class FrameOdometer:
             return self._fail(f"{0 if mask is None else int(mask.sum())} homography inliers among "
                               f"{len(uv1)} tracks (need {p.min_inliers})")
         inl = np.flatnonzero(mask.ravel())
-        ok_pnp, rvec, tvec = cv2.solvePnP(obj[inl], uv1[inl], self._K, None, rvec0.copy(),
-                                          tvec0.reshape(3, 1).copy(), useExtrinsicGuess=True,
-                                          flags=cv2.SOLVEPNP_ITERATIVE)
-        if not ok_pnp:
-            return self._fail("PnP failed")
-        idx = inl
-        obj_i, uv_i = obj[idx], uv1[idx]
-        rvec, tvec = cv2.solvePnPRefineLM(obj_i, uv_i, self._K, None, rvec, tvec)
-        proj, J = cv2.projectPoints(obj_i, rvec, tvec, self._K, None)
+        obj_i, uv_i = obj[inl], uv1[inl]
+        try:
+            ok_pnp, rvec, tvec = cv2.solvePnP(obj_i, uv_i, self._K, None, rvec0.copy(),
+                                              tvec0.reshape(3, 1).copy(), useExtrinsicGuess=True,
+                                              flags=cv2.SOLVEPNP_ITERATIVE)
+            if not ok_pnp:
+                return self._fail("PnP failed")
+            rvec, tvec = cv2.solvePnPRefineLM(obj_i, uv_i, self._K, None, rvec, tvec)
+            proj, J = cv2.projectPoints(obj_i, rvec, tvec, self._K, None)
+        except cv2.error as exc:
+            return self._fail(f"PnP failed: {str(exc).strip().splitlines()[-1][:80]}")
         res = (proj.reshape(-1, 2) - uv_i).ravel()
-        n = len(idx)
+        n = len(inl)
         dof = max(2 * n - 6, 1)
         s2 = float(res @ res) / dof
         Jp = J[:, :6]
@@ -275,9 +277,13 @@ class FrameOdometer:
         stretch = (ATTITUDE_ERROR_GAIN * float(np.hypot(d[0], d[1])) * p.attitude_sigma_rad) ** 2
         cov = cov_c[:2, :2] + stretch * np.eye(2)
         cov = 0.5 * (cov + cov.T)
+        try:
+            motion = FrameMotion(prev.t_s, cur.t_s, float(d[0]), float(d[1]), cov, tracks=len(uv1),
+                                 inliers=n, rms_px=math.sqrt(float(res @ res) / n))
+        except InvalidSampleError as exc:
+            return self._fail(f"degenerate displacement: {exc}")
         self.last_failure = ""
-        return FrameMotion(prev.t_s, cur.t_s, float(d[0]), float(d[1]), cov,
-                           tracks=len(uv1), inliers=n, rms_px=math.sqrt(float(res @ res) / n))
+        return motion
 
 
 def _centre(rvec: FloatArray, tvec: FloatArray) -> FloatArray:
