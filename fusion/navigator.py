@@ -285,6 +285,10 @@ class Navigator:
         self.localizer = localizer
         self.odometer = odometer
         self.last_motion: FrameMotion | None = None
+        self.last_odometry: tuple[float, float] | None = None
+        """``(height_agl_m, height_sigma_m)`` the odometer was given for the last frame it paired
+        (``None`` when the last frame was not paired: a fused fix in ``gaps`` mode, or no
+        odometer); :attr:`last_motion` is its result."""
         self._height_offsets: deque[float] = deque(maxlen=HEIGHT_OFFSET_WINDOW)
         self.ground_elevation_amsl_m = float(ground_elevation_amsl_m)
         self.shadow_enabled = shadow
@@ -480,6 +484,7 @@ class Navigator:
             return
         fused = self._locate(frame) if self.localizer is not None else False
         self._last_t["frame"] = frame.t_s
+        self.last_odometry = self.last_motion = None
         if self.odometer is not None:
             self._odometry(frame, measure=not fused or self.config.vision.odometry == "always")
 
@@ -565,10 +570,9 @@ class Navigator:
             return
         if not measure:
             self.odometer.remember(frame, att, height[0])
-            self.last_motion = None
             return
         motion = self.odometer.measure(frame, att, height[0])
-        self.last_motion = motion
+        self.last_motion, self.last_odometry = motion, height
         if motion is None:
             return
         air = tl.air_displacement(motion.t0_s, motion.t_s)

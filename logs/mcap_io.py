@@ -15,6 +15,8 @@ topic                                 schema                     content
 ``/vision/fix_info``                  fbnav.VisionFix (JSON)     NED fix, 2×2/3×3 covariance,
                                                                  quality, prior, fused / rejected
 ``/vision/no_fix``                    fbnav.NoFix (JSON)         frames without a fix and why
+``/vision/odometry``                  fbnav.FrameMotion (JSON)   each frame the visual odometry
+                                                                 paired: displacement or failure
 ``/nav/fix``                          foxglove.LocationFix       navigation solution (10 Hz)
 ``/nav/solution``                     fbnav.NavSolution (JSON)   mode, eph_m, wind, heading bias,
                                                                  NED covariance, velocity
@@ -417,6 +419,7 @@ AIR_DATA = "/air_data"
 VISION_FIX = "/vision/fix"
 VISION_FIX_INFO = "/vision/fix_info"
 VISION_NO_FIX = "/vision/no_fix"
+VISION_ODOMETRY = "/vision/odometry"
 NAV_FIX = "/nav/fix"
 NAV_SOLUTION = "/nav/solution"
 DIAGNOSTICS = "/nav/diagnostics"
@@ -457,6 +460,10 @@ JSON_SCHEMAS: dict[str, dict[str, Any]] = {
                                test_ratio=_NN, loop=_S, **_QUALITY, **_PRIOR),
     "fbnav.NoFix": _schema("fbnav.NoFix", t_s=_N, frame_index=_I, arrival_t_s=_N, reason=_S,
                            detail=_S, loop=_S, **_QUALITY, **_PRIOR),
+    "fbnav.FrameMotion": _schema("fbnav.FrameMotion", t_s=_N, frame_index=_I, t0_s=_NN,
+                                 d_north_m=_NN, d_east_m=_NN, covariance="array|null",
+                                 tracks="integer|null", inliers="integer|null", rms_px=_NN,
+                                 height_agl_m=_N, height_sigma_m=_N, failure=_S),
     "fbnav.NavSolution": _schema("fbnav.NavSolution", **_SOLUTION),
     "fbnav.UpdateDiagnostics": _schema(
         "fbnav.UpdateDiagnostics", t_s=_N, source=_S, observation=_A, observation_variance=_A,
@@ -471,7 +478,7 @@ JSON_SCHEMAS: dict[str, dict[str, Any]] = {
 TOPIC_SCHEMAS = {
     GPS: "fbnav.Gps", ATTITUDE: "fbnav.Attitude", AIR_DATA: "fbnav.AirData",
     VISION_FIX_INFO: "fbnav.VisionFix", VISION_NO_FIX: "fbnav.NoFix",
-    NAV_SOLUTION: "fbnav.NavSolution", DR_SOLUTION: "fbnav.NavSolution",
+    VISION_ODOMETRY: "fbnav.FrameMotion", NAV_SOLUTION: "fbnav.NavSolution", DR_SOLUTION: "fbnav.NavSolution",
     DIAGNOSTICS: "fbnav.UpdateDiagnostics", TIMING: "fbnav.Timing",
 }
 

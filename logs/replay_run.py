@@ -73,6 +73,21 @@ def _flat(mapping: dict[str, Any], prefix: str = "") -> dict[str, Any]:
 
 
 def peak_rss_mb() -> float:
+    """This process's peak resident set size (MB).
+
+    On Linux the high-water mark of the process's own address space (``VmHWM`` of
+    ``/proc/self/status``): ``ru_maxrss`` is preserved across ``execve``, so a process started by
+    fork + exec (multiprocessing's ``spawn``, as ``fbnav bench replay`` does) reports at least the
+    parent's RSS at the fork — the source of the 634–636 MB "spikes" of first bench runs, whose
+    parent had just simulated the hour scenario (docs/replay.md). Elsewhere ``ru_maxrss``.
+    """
+    try:
+        with open("/proc/self/status", encoding="ascii") as fh:
+            for line in fh:
+                if line.startswith("VmHWM:"):
+                    return float(line.split()[1]) / 1024.0
+    except (OSError, ValueError, IndexError):
+        pass
     return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
 
 
@@ -172,6 +187,7 @@ class ReplayRun:
                                           - (self.loc.time_s - loc_before))
             diags = self.nav.diagnostics()
             self._diagnostics(diags)
+            self._odometry(frame.t_s, frame.frame_index)
             if self.loc.last is None:
                 return  # navigator not initialised yet: the frame was not localised
             prior, result = self.loc.last
@@ -189,6 +205,24 @@ class ReplayRun:
             self._no_fix(result, frame.frame_index, arrival_s, prior)
         else:
             self._fix(result, frame.frame_index, arrival_s, prior, diags)
+
+    def _odometry(self, t_s: float, index: int) -> None:
+        """The navigator's visual-odometry result for the frame just pushed, if it paired it."""
+        height = getattr(self.nav, "last_odometry", None)
+        if height is None:
+            return
+        m = self.nav.last_motion
+        odometer = self.nav.odometer
+        record: dict[str, Any] = {
+            "t_s": t_s, "frame_index": index, "t0_s": None, "d_north_m": None,
+            "d_east_m": None, "covariance": None, "tracks": None, "inliers": None, "rms_px": None,
+            "height_agl_m": height[0], "height_sigma_m": height[1],
+            "failure": "" if m is not None else getattr(odometer, "last_failure", "")}
+        if m is not None:
+            record.update(t0_s=m.t0_s, d_north_m=m.d_north_m, d_east_m=m.d_east_m,
+                          covariance=np.asarray(m.covariance).ravel().tolist(), tracks=m.tracks,
+                          inliers=m.inliers, rms_px=m.rms_px if math.isfinite(m.rms_px) else None)
+        self.rec.write_json(ch.VISION_ODOMETRY, record, t_s)
 
     def _prior_fields(self, prior: LocalizerPrior | None) -> dict[str, Any]:
         if prior is None:

@@ -137,6 +137,15 @@ def test_closed_loop_records_every_channel_on_the_autopilot_clock(scenario: Path
     assert sorted(d["t_s"] for d in vision_diag) == sorted(f["t_s"] for f in fixes)
     assert sum(f["fused"] for f in fixes) >= 0.8 * len(fixes)
     assert all(f["attempt"] == "first" or f["attempt"].startswith("retry (") for f in fixes)
+    # visual odometry (default "gaps"): a record for each paired frame, none with a fused fix;
+    # every displacement has its update record, every failure its reason
+    odo = decoded(run_a, ch.VISION_ODOMETRY)
+    fused_t = {f["t_s"] for f in fixes if f["fused"]}
+    assert all(o["t_s"] not in fused_t for o in odo)
+    odo_diag = {d["t_s"] for d in decoded(run_a, ch.DIAGNOSTICS) if d["source"] == "vision_odometry"}
+    assert odo_diag == {o["t_s"] for o in odo if o["d_north_m"] is not None}
+    assert all(o["failure"] for o in odo if o["d_north_m"] is None)
+    assert all(o["height_agl_m"] > 0.0 and o["height_sigma_m"] > 0.0 for o in odo)
     sol = decoded(run_a, ch.NAV_SOLUTION)
     assert {"VISION"} <= {s["mode"] for s in sol}  # the sim denies GPS from 3 s
     fix = next(iter(ch.read_messages(run_a, [ch.NAV_FIX]))).decode()
@@ -223,6 +232,33 @@ def test_open_loop_takes_the_prior_from_the_log_gps_and_never_fuses(
     assert "VISION" not in {s["mode"] for s in decoded(out, ch.NAV_SOLUTION)}
     assert ch.DR_SOLUTION not in ch.topic_counts(out)  # the main solution is dead reckoning here
     assert result.fused == 0 and result.no_fixes == len(no_fix)
+
+
+def test_frames_without_fixes_are_paired_by_the_visual_odometry_and_recorded(
+        scenario: Path, tmp_path: Path) -> None:
+    # GIVEN a localiser that never finds a fix (every frame is a gap), the default "gaps" odometry
+    out, off = tmp_path / "odo.mcap", tmp_path / "odo_off.mcap"
+    replay(ReplayInputs.scenario(scenario, MAP, OFFSET_S), FbnavConfig(), out,
+           geo_map=small_map(), localizer=NoFixLocalizer())
+    odo = decoded(out, ch.VISION_ODOMETRY)
+    frames = decoded(out, ch.VISION_NO_FIX)
+    # THEN every localised frame is paired: the first has no predecessor, most of the others give
+    # a displacement of the flight's size (20 m/s at 0.5 s frame spacing: ~10 m), and each
+    # displacement has its update record
+    assert {o["t_s"] for o in odo} == {f["t_s"] for f in frames} and len(odo) >= 10
+    assert "first frame" in odo[0]["failure"] and odo[0]["d_north_m"] is None
+    moved = [o for o in odo if o["d_north_m"] is not None]
+    assert len(moved) >= 0.7 * (len(odo) - 1)
+    assert all(3.0 < math.hypot(o["d_north_m"], o["d_east_m"]) < 20.0 for o in moved)
+    odo_diag = [d for d in decoded(out, ch.DIAGNOSTICS) if d["source"] == "vision_odometry"]
+    assert sorted(d["t_s"] for d in odo_diag) == sorted(o["t_s"] for o in moved)
+    assert sum(d["fused"] for d in odo_diag) >= 0.8 * len(odo_diag)
+    # and with the odometry off nothing of it is recorded
+    replay(ReplayInputs.scenario(scenario, MAP, OFFSET_S),
+           override(FbnavConfig(), "vision.odometry", "off"), off, geo_map=small_map(),
+           localizer=NoFixLocalizer())
+    assert ch.VISION_ODOMETRY not in ch.topic_counts(off)
+    assert not [d for d in decoded(off, ch.DIAGNOSTICS) if d["source"] == "vision_odometry"]
 
 
 def test_without_video_dead_reckoning_and_gps_only_with_gps_denial(
