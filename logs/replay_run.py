@@ -211,8 +211,8 @@ class ReplayRun:
         height = getattr(self.nav, "last_odometry", None)
         if height is None:
             return
-        m = self.nav.last_motion
-        odometer = self.nav.odometer
+        m = getattr(self.nav, "last_motion", None)
+        odometer = getattr(self.nav, "odometer", None)
         record: dict[str, Any] = {
             "t_s": t_s, "frame_index": index, "t0_s": None, "d_north_m": None,
             "d_east_m": None, "covariance": None, "tracks": None, "inliers": None, "rms_px": None,

@@ -168,17 +168,18 @@ def _report_peak(conn) -> None:  # type: ignore[no-untyped-def]
 @pytest.mark.skipif(not Path("/proc/self/status").exists(),
                     reason="VmHWM is Linux's; elsewhere the peak is ru_maxrss")
 def test_a_spawned_child_reports_its_own_peak_not_its_parents() -> None:
-    # GIVEN a parent holding 300 MB (as the bench's parent after simulating the hour scenario)
+    # GIVEN a parent holding 1.5 GB (as the bench's parent after simulating the hour scenario)
     import multiprocessing
 
-    held = np.ones(300 * 2**20 // 8)
+    held = np.ones(1536 * 2**20 // 8)
     ctx = multiprocessing.get_context("spawn")
     parent_conn, child_conn = ctx.Pipe(duplex=False)
     proc = ctx.Process(target=_report_peak, args=(child_conn,))
     proc.start()
     peak = parent_conn.recv()
     proc.join()
-    # THEN the child's peak is its own few tens of MB (ru_maxrss would report >= 300 MB on Linux,
-    # preserved across the spawn's execve), and the parent's memory was really held
-    assert 0.0 < peak < 200.0
+    # THEN the child's peak is its own (its imports: 55 MB in a warm environment, 210 MB in a fresh
+    # clone), not the parent's (ru_maxrss reports >= 1.5 GB there: Linux keeps it across the
+    # spawn's execve), and the parent's memory was really held
+    assert 0.0 < peak < 700.0
     assert float(held[-1]) == 1.0

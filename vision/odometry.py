@@ -44,6 +44,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
+from typing import Any
 
 import cv2
 import numpy as np
@@ -110,8 +111,8 @@ class _Kept:
     height_agl_m: float
 
 
-_LK = dict(winSize=(21, 21), maxLevel=3,
-           criteria=(cv2.TERM_CRITERIA_EPS | cv2.TERM_CRITERIA_COUNT, 20, 0.03))
+_LK: dict[str, Any] = dict(winSize=(21, 21), maxLevel=3,
+                          criteria=(cv2.TERM_CRITERIA_EPS | cv2.TERM_CRITERIA_COUNT, 20, 0.03))
 
 
 def _corners(gray: NDArray[np.uint8], max_corners: int) -> NDArray[np.float64] | None:
@@ -185,14 +186,16 @@ class FrameOdometer:
             gray = read_gray(frame, self.camera)
         except Reject as exc:
             self._prev = None
-            return self._fail(f"frame t={frame.t_s} s unusable: {exc}")
+            self._fail(f"frame t={frame.t_s} s unusable: {exc}")
+            return None
         if self.params.half_resolution:
-            gray = cv2.pyrDown(gray)
+            gray = np.asarray(cv2.pyrDown(gray), dtype=np.uint8)
         R = nav_R_body_from_euler(attitude.roll_rad, attitude.pitch_rad, attitude.yaw_rad)
         self._prev = _Kept(gray, frame.t_s, R, float(height_agl_m))
         return self._prev
 
-    def _fail(self, why: str) -> None:
+    def _fail(self, why: str) -> FrameMotion | None:
+        """Record why no displacement came out (``last_failure``); ``None``."""
         self.last_failure = why
         return None
 
@@ -265,7 +268,8 @@ class FrameOdometer:
             cov_pose = s2 * np.linalg.inv(Jp.T @ Jp)
         except np.linalg.LinAlgError:
             return self._fail("degenerate PnP geometry")
-        centre, Jc = _centre_and_jacobian(rvec.ravel(), tvec.ravel())
+        centre, Jc = _centre_and_jacobian(np.asarray(rvec, dtype=float).ravel(),
+                                          np.asarray(tvec, dtype=float).ravel())
         cov_c = Jc @ cov_pose @ Jc.T
         d = centre[:2]
         dt = cur.t_s - prev.t_s
