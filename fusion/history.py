@@ -176,6 +176,14 @@ class Timeline:
         x, P = scratch.snapshot()
         return x, P, e.held, k
 
+    def held_at(self, t_s: float) -> HeldInputs:
+        """The inputs held at ``t_s`` (>= the oldest entry): what :meth:`state_at` returns with the
+        state, without predicting the state."""
+        k = bisect.bisect_right(self.times, t_s) - 1
+        if k < 0:
+            raise OutOfOrderError(f"time t={t_s} s is older than the state history")
+        return self.entries[k].held
+
     def attitude_at(self, t_s: float) -> AttitudeSample | None:
         """The AHRS attitude at ``t_s``: interpolated between the samples around it when known."""
         k = max(bisect.bisect_right(self.times, t_s) - 1, 0)

@@ -85,6 +85,7 @@ from fusion.ekf import (
 from fusion.errors import InputError, OutOfOrderError
 from fusion.gating import RejectedMeasurement, RejectionMonitor
 from fusion.geodesy import LocalTangentPlane
+from fusion.height_offset import HeightOffset
 from fusion.history import AirEvent, HeldInputs, PositionReset, Timeline
 from fusion.localizer import Localizer, LocalizerPrior, Odometer
 from fusion.models import (
@@ -118,13 +119,6 @@ from fusion.types import (
 
 DIAGNOSTICS_QUEUE = 100000
 """Undrained diagnostics records kept (oldest dropped first)."""
-HEIGHT_OFFSET_WINDOW = 50
-"""Vision fixes whose solved height (baro height − solved height) make the odometry's height
-correction (their mean)."""
-HEIGHT_OFFSET_FIXES_PER_SAMPLE = 5.0
-"""Consecutive fixes counted as one independent height sample (their errors are correlated)."""
-HEIGHT_OFFSET_FLOOR_M = 0.3
-"""The corrected height's 1-sigma never goes below this (flat-ground model error)."""
 
 
 # --------------------------------------------------------------------------------------------------
@@ -289,7 +283,7 @@ class Navigator:
         """``(height_agl_m, height_sigma_m)`` the odometer was given for the last frame it paired
         (``None`` when the last frame was not paired: a fused fix in ``gaps`` mode, or no
         odometer); :attr:`last_motion` is its result."""
-        self._height_offsets: deque[float] = deque(maxlen=HEIGHT_OFFSET_WINDOW)
+        self._height_offset = HeightOffset()
         self.ground_elevation_amsl_m = float(ground_elevation_amsl_m)
         self.shadow_enabled = shadow
         self.fuse_gps_velocity = fuse_gps_velocity
@@ -465,7 +459,7 @@ class Navigator:
             return
         records = self._main.fuse(model)
         if self.fuse_gps_velocity and sample.vel_n_mps is not None:
-            _, _, held, _ = self._main.timeline.state_at(sample.t_s)
+            held = self._main.timeline.held_at(sample.t_s)
             assert held.u is not None
             inflation = correlated_inflation(sample.t_s - self._last_gps_velocity_s, self._tau_s)
             input_cov = inflation * input_velocity_covariance(held.u, self.config.sensors)
@@ -531,32 +525,25 @@ class Navigator:
         if records[0].fused and result.height_agl_m is not None:
             baro = self._baro_height_at(frame.t_s)
             if baro is not None:
-                self._height_offsets.append(baro - result.height_agl_m)
+                self._height_offset.add(baro, result.height_agl_m)
         return records[0].fused
 
     def _baro_height_at(self, t_s: float) -> float | None:
         assert self._main is not None
-        _, _, held, _ = self._main.timeline.state_at(t_s)
-        if held.air is None:
+        air = self._main.timeline.held_at(t_s).air
+        if air is None:
             return None
-        return held.air.sample.alt_amsl_m - self.ground_elevation_amsl_m
+        return air.sample.alt_amsl_m - self.ground_elevation_amsl_m
 
     def odometry_height(self, t_s: float) -> tuple[float, float] | None:
         """The camera height above ground for the odometry's scale at ``t_s`` and its 1-sigma (m):
-        the baro height minus the mean offset of the last fused vision fixes' solved heights
-        (:data:`HEIGHT_OFFSET_WINDOW`), or the baro height ± ``sensors.height_sigma_m`` without
-        any; ``None`` before air data."""
+        the baro height corrected by the last fused vision fixes' solved heights
+        (:class:`fusion.height_offset.HeightOffset`), or the baro height ±
+        ``sensors.height_sigma_m`` without any; ``None`` before air data."""
         baro = self._baro_height_at(t_s)
         if baro is None:
             return None
-        offsets = self._height_offsets
-        if not offsets:
-            return baro, self.config.sensors.height_sigma_m
-        mean = sum(offsets) / len(offsets)
-        var = sum((o - mean) ** 2 for o in offsets) / max(len(offsets) - 1, 1)
-        n_eff = max(len(offsets) / HEIGHT_OFFSET_FIXES_PER_SAMPLE, 1.0)
-        sigma = math.sqrt(var / n_eff + HEIGHT_OFFSET_FLOOR_M**2)
-        return baro - mean, min(sigma, self.config.sensors.height_sigma_m)
+        return self._height_offset.corrected(baro, self.config.sensors.height_sigma_m)
 
     def _odometry(self, frame: CameraFrame, measure: bool) -> None:
         """Pair the frame with the previous one and fuse the displacement at its capture time
@@ -576,7 +563,7 @@ class Navigator:
         if motion is None:
             return
         air = tl.air_displacement(motion.t0_s, motion.t_s)
-        _, _, held, _ = tl.state_at(motion.t_s)
+        held = tl.held_at(motion.t_s)
         if air is None or held.u is None:
             return
         inflation = correlated_inflation(motion.t_s - self._last_odometry_s, self._tau_s)
