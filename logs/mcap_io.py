@@ -1,6 +1,7 @@
 """MCAP recording and reading of a replay.
 
-Channels written by :mod:`logs.replay` (``log_time`` = measurement time, see below):
+Channels written by :mod:`logs.replay` (``log_time`` = measurement time, see below; ``fbnav link
+--record`` writes some of them with the same schemas, :mod:`logs.link_record`):
 
 ====================================  =========================  ==================================
 topic                                 schema                     content
@@ -502,6 +503,25 @@ def solution_record(sol: Any) -> dict[str, Any]:
         "alt_amsl_m": sol.alt_amsl_m, "vel_n_mps": sol.vel_n_mps, "vel_e_mps": sol.vel_e_mps,
         "last_update_source": sol.last_update.source if sol.last_update is not None else None,
     }
+
+
+def odometry_record(t_s: float, frame_index: int, height: tuple[float, float], motion: Any,
+                    failure: str) -> dict[str, Any]:
+    """The ``fbnav.FrameMotion`` JSON of a frame the visual odometry paired (``/vision/odometry``;
+    ``fbnav replay`` and ``fbnav link --record``): the :class:`fusion.types.FrameMotion` (``None``:
+    no displacement, ``failure`` says why) and the ``(height_agl_m, height_sigma_m)`` it was
+    measured with (:attr:`fusion.navigator.Navigator.last_odometry`)."""
+    record: dict[str, Any] = {
+        "t_s": t_s, "frame_index": frame_index, "t0_s": None, "d_north_m": None,
+        "d_east_m": None, "covariance": None, "tracks": None, "inliers": None, "rms_px": None,
+        "height_agl_m": height[0], "height_sigma_m": height[1],
+        "failure": "" if motion is not None else failure}
+    if motion is not None:
+        m = motion
+        record.update(t0_s=m.t0_s, d_north_m=m.d_north_m, d_east_m=m.d_east_m,
+                      covariance=np.asarray(m.covariance).ravel().tolist(), tracks=m.tracks,
+                      inliers=m.inliers, rms_px=m.rms_px if math.isfinite(m.rms_px) else None)
+    return record
 
 
 @functools.cache

@@ -94,7 +94,7 @@ from logs.replay_run import (
 from logs.video import FrameReport, UnreadableFrame, open_frame_source
 from vision.camera import CameraModel, load_camera
 from vision.maps import GeoMap, load_map
-from vision.odometry import FrameOdometer, OdometryParams
+from vision.odometry import make_odometer
 
 if TYPE_CHECKING:  # gtsam (~40 MB resident) is imported only when the smoother is built
     from fusion.smoother import FixedLagSmootherNavigator
@@ -316,8 +316,7 @@ def replay(inputs: ReplayInputs, config: FbnavConfig, out: str | Path, *,
         odometer = None
         if config.vision.odometry != "off" and loc is not None and not open_loop:
             assert camera is not None
-            odometer = FrameOdometer(camera, OdometryParams(
-                attitude_sigma_rad=math.radians(config.sensors.attitude_sigma_deg)))
+            odometer = make_odometer(config, camera)
             notes.append(f"visual odometry: frame-to-frame displacements fused "
                          f"(vision.odometry = {config.vision.odometry})")
         nav = Navigator(config, ltp, None if open_loop else loc, ground_m, odometer=odometer)

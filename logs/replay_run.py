@@ -211,17 +211,9 @@ class ReplayRun:
         height = getattr(self.nav, "last_odometry", None)
         if height is None:
             return
-        m = getattr(self.nav, "last_motion", None)
         odometer = getattr(self.nav, "odometer", None)
-        record: dict[str, Any] = {
-            "t_s": t_s, "frame_index": index, "t0_s": None, "d_north_m": None,
-            "d_east_m": None, "covariance": None, "tracks": None, "inliers": None, "rms_px": None,
-            "height_agl_m": height[0], "height_sigma_m": height[1],
-            "failure": "" if m is not None else getattr(odometer, "last_failure", "")}
-        if m is not None:
-            record.update(t0_s=m.t0_s, d_north_m=m.d_north_m, d_east_m=m.d_east_m,
-                          covariance=np.asarray(m.covariance).ravel().tolist(), tracks=m.tracks,
-                          inliers=m.inliers, rms_px=m.rms_px if math.isfinite(m.rms_px) else None)
+        record = ch.odometry_record(t_s, index, height, getattr(self.nav, "last_motion", None),
+                                    getattr(odometer, "last_failure", ""))
         self.rec.write_json(ch.VISION_ODOMETRY, record, t_s)
 
     def _prior_fields(self, prior: LocalizerPrior | None) -> dict[str, Any]:

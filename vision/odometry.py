@@ -44,7 +44,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import cv2
 import numpy as np
@@ -55,6 +55,9 @@ from fusion.rotations import nav_R_body_from_euler
 from fusion.types import AttitudeSample, CameraFrame, FrameMotion
 from vision.camera import CameraModel
 from vision.localize.view import Reject, body_R_cam, read_gray
+
+if TYPE_CHECKING:
+    from fusion.config import FbnavConfig
 
 FloatArray = NDArray[np.float64]
 
@@ -288,6 +291,16 @@ class FrameOdometer:
             return self._fail(f"degenerate displacement: {exc}")
         self.last_failure = ""
         return motion
+
+
+def make_odometer(config: FbnavConfig, camera: CameraModel) -> FrameOdometer | None:
+    """The odometer ``config.vision.odometry`` asks for, ``None`` when it is ``off``: the default
+    :class:`OdometryParams` with the AHRS roll/pitch sigma of ``config.sensors`` (what
+    ``fbnav replay`` and ``fbnav link`` both use)."""
+    if config.vision.odometry == "off":
+        return None
+    return FrameOdometer(camera, OdometryParams(
+        attitude_sigma_rad=math.radians(config.sensors.attitude_sigma_deg)))
 
 
 def _centre(rvec: FloatArray, tvec: FloatArray) -> FloatArray:
