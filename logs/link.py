@@ -20,12 +20,25 @@ messages, fbnav sends only its own 1 Hz HEARTBEAT and STATUSTEXT announcements).
 from a navigator whose newest sample is more than :data:`MAX_PROPAGATION_S` old (autopilot silent).
 
 ``calibration`` (:mod:`logs.link_calibration`, ``--calibrate-online``): fed while GPS is trusted;
-once ready the link switches to the calibrated camera's localiser and frame-time shift.
+once ready the link switches to the calibrated camera's localiser, odometer and frame-time shift.
+
+Visual odometry (``camera`` given and ``vision.odometry`` not ``off``): the navigator pairs
+consecutive frames exactly as in ``fbnav replay`` (:class:`vision.odometry.FrameOdometer`;
+``gaps``: only frames without a fused fix) and fuses the displacements, so the estimate drifts
+less between fixes; recorded on ``/vision/odometry``.
 
 Threads: the main loop owns the navigator; the frame worker takes a frame from the camera, reads
 the search prior under the navigator lock, localises outside it and hands the result back; the
 main loop fuses it (:class:`logs.link_frames.PrecomputedLocalizer` answers the navigator's
-localiser call).
+localiser call). The worker first waits (at most :data:`TELEMETRY_WAIT_S`) for an attitude at
+or after the frame's time, so prior, fix and odometry use the attitude at the frame time. The
+navigator's odometer runs in the main loop, inside that fusion (the worker never touches it): it
+sees the frames in the worker's order, which is capture order, and costs the main loop about what
+replay's navigator stage costs per paired frame (tracking and pose solve, ~10 ms at 320×240; a
+grey conversion for a frame it only keeps). Each result carries the camera setup
+(localiser, frame-time shift, odometry camera, generation) the worker used for it; the first
+result of a new generation (the online calibration's handover) rebuilds the odometer for its
+camera, so no pair spans two calibrations.
 """
 
 from __future__ import annotations
@@ -60,7 +73,7 @@ from fusion.link_logic import (
     status_text,
 )
 from fusion.localizer import Localizer
-from fusion.models import gps_horizontal_sigma_m
+from fusion.models import SOURCE_ODOMETRY, gps_horizontal_sigma_m
 from fusion.navigator import Navigator
 from fusion.types import (
     AirDataSample,
@@ -76,6 +89,7 @@ from logs import mavlink_link as ml
 from logs.link_calibration import wait_for_telemetry, write_calibration_record
 from logs.link_frames import MAX_FRAME_AGE_S, FrameFeeder, PrecomputedLocalizer
 from logs.link_output import OdometryPose, ProfileEncoder
+from vision.odometry import make_odometer
 
 __all__ = ["MAX_FRAME_AGE_S", "FrameFeeder", "Link", "LinkCounts"]
 
@@ -92,6 +106,11 @@ GPS_FLOOR_S = 30.0
 that fix's accuracy (:func:`fusion.link_logic.propagate`, ``floor_sigma_m``)."""
 DECISION_PERIOD_S = 0.05
 """Decisions run at least this often (and at twice the send rate, and on every GPS fix change)."""
+TELEMETRY_WAIT_S = 0.25
+"""The frame worker waits up to this long (autopilot time) for an ATTITUDE at or after a frame's
+capture time before localising it, so the prior and then the navigator's fusion and odometry use
+the attitude interpolated at the frame time, as in replay (whose telemetry is read ahead by the
+processing latency), not the sample before it, whichever of frame and message came first."""
 SOURCE_SET_RETRY_S = 1.0
 SOURCE_SET_TRIES = 3
 _VISION_SOURCES = ("vision", "vision_reset")
@@ -116,34 +135,56 @@ class LinkCounts:
     frames_without_attitude: int = 0
     outputs: int = 0
     statustexts: int = 0
+    odometry_fused: int = 0
+    """Visual-odometry displacements fused by the main filter."""
+    odometry_rejected: int = 0
+    """Visual-odometry displacements its gate rejected."""
     events: list[LinkEvent] = field(default_factory=list)
 
 
+@dataclass(frozen=True, slots=True)
+class FrameSetup:
+    """What a frame is processed with: the ``localizer``, the ``frame_shift_s`` added to its time,
+    the ``camera`` of the visual odometry (``None``: no odometry) and the setup's ``generation``
+    (incremented by the calibration's handover). Replaced as a whole, so the frame worker reads
+    one consistent setup per frame."""
+
+    localizer: Localizer | None
+    frame_shift_s: float = 0.0
+    camera: Any = None
+    generation: int = 0
+
+
 class Link:
-    """The runner (module docstring). ``ltp``/``ground_elevation_amsl_m`` are the map's frame."""
+    """The runner (module docstring). ``ltp``/``ground_elevation_amsl_m`` are the map's frame;
+    ``camera`` (a :class:`vision.camera.CameraModel`, the frames' camera) turns on the visual
+    odometry that ``config.vision.odometry`` asks for (``None``: none)."""
 
     def __init__(self, config: FbnavConfig, connection: ml.MavlinkConnection, ltp: LocalTangentPlane,
                  ground_elevation_amsl_m: float, *, localizer: Localizer | None = None,
                  frames: FrameFeeder | None = None, clock: ml.Clock | None = None,
                  sysid: int | None = None, compid: int | None = None, recorder: Any = None,
                  spoof: SpoofSettings | None = None, calibration: Any = None,
-                 on_event: Callable[[LinkEvent], None] | None = None) -> None:
+                 on_event: Callable[[LinkEvent], None] | None = None, camera: Any = None) -> None:
         self.cfg, self.profile = config, config.link.profile
         self.conn, self.ltp, self.ground_m = connection, ltp, float(ground_elevation_amsl_m)
         self.decoder = ml.TelemetryDecoder(sysid, compid)
         self.clock = clock or ml.ScaledClock(1.0)
         self.boot = ml.BootClock()
-        self.localizer, self.frames, self.on_event = localizer, frames, on_event
+        odometry_camera = camera if config.vision.odometry != "off" else None
+        self._setup = FrameSetup(localizer, 0.0, odometry_camera)
+        self._odometry_generation = 0
+        self.frames, self.on_event = frames, on_event
         self.recorder: Any = None
         if recorder is not None:
             from logs.link_record import LinkRecorder
 
             self.recorder = LinkRecorder(recorder, config)
         self._spoof_settings = spoof
-        self.calibration, self._frame_shift_s = calibration, 0.0
+        self.calibration = calibration
         self.counts = LinkCounts()
         self._lock = threading.Lock()
-        self._results: queue.Queue[tuple[CameraFrame, VisionFix | NoFix]] = queue.Queue()
+        self._results: queue.Queue[tuple[CameraFrame, VisionFix | NoFix, FrameSetup]] = queue.Queue()
         self._stop = threading.Event()
         self._worker: threading.Thread | None = None
         self._last_frame_boot_s = -math.inf
@@ -154,12 +195,26 @@ class Link:
         self._restart()
 
     # -- state -----------------------------------------------------------------------------------
+    @property
+    def localizer(self) -> Localizer | None:
+        """The localiser frames are localised with now (the calibrated one after the handover)."""
+        return self._setup.localizer
+
+    @property
+    def frame_shift_s(self) -> float:
+        """Added to every frame's capture time (the calibrated clock offset after the handover)."""
+        return self._setup.frame_shift_s
+
     def _restart(self) -> None:
         """Fresh navigator and decisions (start, or the autopilot rebooted)."""
-        self._pre = PrecomputedLocalizer(self.localizer.name if self.localizer else "none")
+        setup = self._setup
+        self._pre = PrecomputedLocalizer(setup.localizer.name if setup.localizer else "none")
+        odometer = make_odometer(self.cfg, setup.camera) if setup.camera is not None else None
         with self._lock:
-            self.nav = Navigator(self.cfg, self.ltp, self._pre if self.localizer else None, self.ground_m,
-                                 shadow=True, history_s=LINK_HISTORY_S)
+            self.nav = Navigator(self.cfg, self.ltp, self._pre if setup.localizer else None,
+                                 self.ground_m, odometer=odometer, shadow=True,
+                                 history_s=LINK_HISTORY_S)
+            self._odometry_generation = setup.generation
         self.supervisor = LinkSupervisor(self.cfg)
         self.spoof = SpoofDetector(self._spoof_settings)
         self.decision: LinkDecision | None = None
@@ -230,11 +285,14 @@ class Link:
             self.recorder.finish()
 
     def poll(self) -> None:
-        """One iteration: receive, fuse finished frames, decide, send."""
+        """One iteration: receive, fuse finished frames, decide, send (decided at the time after
+        the fusion: the time it took, a few milliseconds with the odometry, is not sent stale)."""
         local = self.clock.now()
         for msg in self.conn.receive():
             self._handle(msg, local)
-        self._drain_frames()
+        if not self._results.empty():
+            self._drain_frames()
+            local = self.clock.now()
         t = self.boot.now(local)
         if self.calibration is not None and t is not None:
             self._calibration_step(t)
@@ -339,7 +397,12 @@ class Link:
             diagnostics = self.nav.diagnostics()
         self.counts.samples += 1
         for d in diagnostics:
-            if d.fused and d.source in _FIX_SOURCES:
+            if d.source == SOURCE_ODOMETRY:
+                if d.fused:
+                    self.counts.odometry_fused += 1
+                else:
+                    self.counts.odometry_rejected += 1
+            elif d.fused and d.source in _FIX_SOURCES:
                 self.t_fix_main = max(self.t_fix_main, d.t_s)
                 if d.source.endswith("_reset") and self._sending:
                     self.reset_counter += 1
@@ -352,19 +415,26 @@ class Link:
             frame = self.frames.next_frame(self._stop)
             if frame is None:
                 continue
-            if self._frame_shift_s > 0.0:  # a calibrated offset moved it ahead: wait for telemetry
-                wait_for_telemetry(lambda: self.latest_att, frame.t_s + self._frame_shift_s, self._stop)
-            self._frame_in(frame)
+            setup = self._setup  # one consistent setup for this frame (the handover replaces it)
+            # telemetry up to the frame's time first (TELEMETRY_WAIT_S); longer when a calibrated
+            # offset moved the frame ahead
+            wait_s = 2.0 if setup.frame_shift_s > 0.0 else TELEMETRY_WAIT_S / self.clock.scale
+            wait_for_telemetry(lambda: self.latest_att, frame.t_s + setup.frame_shift_s, self._stop,
+                               wait_s)
+            self._frame_in(frame, setup)
 
-    def _frame_in(self, frame: CameraFrame) -> None:
-        """One camera frame (autopilot clock, before the calibrated shift): localise, hand back."""
-        assert self.localizer is not None
+    def _frame_in(self, frame: CameraFrame, setup: FrameSetup | None = None) -> None:
+        """One camera frame (autopilot clock, before the calibrated shift): localise, hand back
+        (``setup``: the one the frame is processed with, default the current one)."""
+        setup = setup or self._setup
+        localizer = setup.localizer
+        assert localizer is not None
         self._last_frame_boot_s = frame.t_s
         self.counts.frames += 1
         if self.calibration is not None:
             self.calibration.offer_frame(frame)
-        if self._frame_shift_s != 0.0:
-            frame = CameraFrame(frame.t_s + self._frame_shift_s, frame.image, frame.frame_index)
+        if setup.frame_shift_s != 0.0:
+            frame = CameraFrame(frame.t_s + setup.frame_shift_s, frame.image, frame.frame_index)
         att = self.latest_att
         if att is None or frame.t_s - att.t_s > MAX_PROPAGATION_S:
             self.counts.frames_without_attitude += 1  # the autopilot is silent: no pose prior
@@ -379,28 +449,49 @@ class Link:
         if prior is None:
             return
         try:
-            result = self.localizer.locate(frame, prior)
+            result = localizer.locate(frame, prior)
         except Exception:  # noqa: BLE001 - a crashing localiser must not stop the link
             self.counts.localizer_errors += 1
             return
-        self._results.put((frame, result))
+        self._results.put((frame, result, setup))
 
     def _drain_frames(self) -> None:
+        """Fuse the worker's results in its order (capture order): fix, then odometry."""
         while True:
             try:
-                frame, result = self._results.get_nowait()
+                frame, result, setup = self._results.get_nowait()
             except queue.Empty:
                 return
+            if setup.generation != self._odometry_generation:
+                self._new_odometer(setup)
             self._pre.set(frame, result)
             if not self._push(frame):
                 self.counts.frames_late += 1
                 continue
+            if self.recorder is not None:
+                self._record_odometry(frame)
             shadow = self.nav.shadow_solution
             lu = shadow.last_update if shadow is not None else None
             if isinstance(result, VisionFix):
                 self.counts.fixes += 1
                 if lu is not None and lu.fused and lu.source in _VISION_SOURCES:
                     self.t_fix_shadow = max(self.t_fix_shadow, lu.t_s)
+
+    def _new_odometer(self, setup: FrameSetup) -> None:
+        """A frame of a new camera setup: a fresh odometer for its camera (no pair across it)."""
+        odometer = make_odometer(self.cfg, setup.camera) if setup.camera is not None else None
+        with self._lock:
+            self.nav.odometer = odometer
+            self._odometry_generation = setup.generation
+
+    def _record_odometry(self, frame: CameraFrame) -> None:
+        """``/vision/odometry`` for the frame just fused, if the odometer paired it (as replay)."""
+        nav = self.nav
+        if nav.last_odometry is None or frame.t_s < 0.0:
+            return
+        failure = nav.odometer.last_failure if nav.odometer is not None else ""
+        self.recorder.odometry(frame.t_s, frame.frame_index, nav.last_odometry, nav.last_motion,
+                               failure)
 
     # -- decisions and outputs -------------------------------------------------------------------
     def _estimate(self, sol: NavSolution | None, t_s: float, shadow: bool) -> SendableEstimate | None:
@@ -543,7 +634,10 @@ class Link:
         """Announce / record the calibration's news; switch to the calibrated camera when ready."""
         update = self.calibration.poll(t, self._gps_trusted(t))
         if update.ready is not None:
-            self.localizer, self._frame_shift_s = update.ready.localizer, update.ready.frame_shift_s
+            old = self._setup
+            camera = update.ready.camera if old.camera is not None else None  # odometry stays off
+            self._setup = FrameSetup(update.ready.localizer, update.ready.frame_shift_s, camera,
+                                     old.generation + 1)
         for record in update.records:
             if self.recorder is not None:
                 write_calibration_record(self.recorder.rec, record)

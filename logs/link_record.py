@@ -2,17 +2,19 @@
 
 Channels (``log_time`` = the autopilot's boot time of the value, as in every fbnav MCAP):
 
-=================  ======================  ==========================================================
-topic              schema                  content
-=================  ======================  ==========================================================
-``/attitude``      fbnav.Attitude          every ATTITUDE sample
-``/air_data``      fbnav.AirData           every VFR_HUD sample
-``/gps``           fbnav.Gps               every GPS_RAW_INT sample, ``used`` false while spoofing
-                                           is flagged
-``/nav/solution``  fbnav.NavSolution       the main estimate at up to 10 Hz
-``/link/event``    fbnav.LinkEvent         every announcement (kind, STATUSTEXT text, severity)
-``/link/output``   fbnav.LinkOutput        every position sent, every stop, every source-set switch
-=================  ======================  ==========================================================
+====================  ======================  ==========================================================
+topic                 schema                  content
+====================  ======================  ==========================================================
+``/attitude``         fbnav.Attitude          every ATTITUDE sample
+``/air_data``         fbnav.AirData           every VFR_HUD sample
+``/gps``              fbnav.Gps               every GPS_RAW_INT sample, ``used`` false while spoofing
+                                              is flagged
+``/nav/solution``     fbnav.NavSolution       the main estimate at up to 10 Hz
+``/vision/odometry``  fbnav.FrameMotion       each frame the visual odometry paired (displacement
+                                              or failure), as in ``fbnav replay``; only with odometry
+``/link/event``       fbnav.LinkEvent         every announcement (kind, STATUSTEXT text, severity)
+``/link/output``      fbnav.LinkOutput        every position sent, every stop, every source-set switch
+====================  ======================  ==========================================================
 
 Metadata: ``config`` (every ``section.key`` of the run configuration), ``link`` (profile,
 version) and ``time`` (``unix_minus_boot_s``: UTC Unix seconds minus boot seconds, from the
@@ -26,7 +28,7 @@ from typing import Any
 
 from fusion.config import FbnavConfig, config_to_mapping
 from fusion.link_logic import GpsTimeReference, LinkEvent
-from fusion.types import AirDataSample, AttitudeSample, GpsSample, NavSolution
+from fusion.types import AirDataSample, AttitudeSample, FrameMotion, GpsSample, NavSolution
 from logs import mcap_io as ch
 
 EVENT_TOPIC = "/link/event"
@@ -78,6 +80,12 @@ class LinkRecorder:
 
     def solution(self, sol: NavSolution) -> None:
         self.rec.write_json(ch.NAV_SOLUTION, ch.solution_record(sol), sol.t_s)
+
+    def odometry(self, t_s: float, frame_index: int, height: tuple[float, float],
+                 motion: FrameMotion | None, failure: str) -> None:
+        """A frame the navigator's odometer paired (:func:`logs.mcap_io.odometry_record`)."""
+        self.rec.write_json(ch.VISION_ODOMETRY,
+                            ch.odometry_record(t_s, frame_index, height, motion, failure), t_s)
 
     def event(self, event: LinkEvent) -> None:
         self.rec.write_json(EVENT_TOPIC, {"t_s": event.t_s, "kind": event.kind, "text": event.text,

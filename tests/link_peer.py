@@ -302,10 +302,12 @@ class Run:
 
 def run_link(config: FbnavConfig, sensors: SimulatedSensors, frames: Any, localizer: Localizer,
              ltp: LocalTangentPlane, ground_elevation_amsl_m: float, *, end_s: float, scale: float,
-             udpin: bool = True, frames_until_s: float = math.inf, **peer_kw: Any) -> Run:
+             udpin: bool = True, frames_until_s: float = math.inf, camera: Any = None,
+             recorder: Any = None, **peer_kw: Any) -> Run:
     """Run a :class:`logs.link.Link` in this thread against a :class:`FakeAutopilot` process until
     ``end_s`` (boot seconds); ``frames`` (a :class:`logs.video.FrameSource`) are released at their
-    capture time, none after ``frames_until_s``."""
+    capture time, none after ``frames_until_s``. ``camera`` (the frames' camera model) turns on the
+    link's visual odometry, ``recorder`` (an MCAP recorder) its recording."""
     from logs import mavlink_link as ml  # noqa: PLC0415 (the autopilot process must not import these)
     from logs.link import Link  # noqa: PLC0415
     from logs.link_frames import TimedFrameFeeder  # noqa: PLC0415
@@ -315,7 +317,7 @@ def run_link(config: FbnavConfig, sensors: SimulatedSensors, frames: Any, locali
     url = f"udpin:127.0.0.1:{port}" if udpin else f"udpout:127.0.0.1:{ap.port}"
     conn = ml.MavlinkConnection(url)
     link = Link(config, conn, ltp, ground_elevation_amsl_m, localizer=localizer,
-                clock=ml.ScaledClock(scale))
+                clock=ml.ScaledClock(scale), camera=camera, recorder=recorder)
     if math.isfinite(frames_until_s):
         keep = frames.times.t_camera_s < frames_until_s
         frames.times = replace(frames.times, frame_index=frames.times.frame_index[keep],

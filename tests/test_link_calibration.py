@@ -65,6 +65,7 @@ class StubCalibrator:
     frames_matched: int = 0
     result: StubResult | None = None
     add_frame_delay_s: float = 0.0
+    camera: Any = "calibrated camera"
 
     @property
     def ready(self) -> bool:
@@ -83,7 +84,7 @@ class StubCalibrator:
     def update(self, force: bool = False) -> StubResult | None:
         if self.frames_matched % 2:
             return None
-        self.result = StubResult(self.frames_matched)
+        self.result = StubResult(self.frames_matched, self.camera)
         return self.result
 
     def status(self) -> str:
@@ -99,6 +100,25 @@ class RecordingLocalizer:
     def locate(self, frame: CameraFrame, prior: LocalizerPrior) -> NoFix:
         self.times.append(frame.t_s)
         return NoFix(frame.t_s, NoFixReason.TOO_FEW_INLIERS, "test double")
+
+
+class SpyOdometer:
+    """An :class:`fusion.localizer.Odometer` that never measures; keeps which frames it was given."""
+
+    name = "spy"
+
+    def __init__(self, camera: Any) -> None:
+        self.camera, self.last_failure = camera, "spy"
+        self.calls: list[tuple[str, float]] = []
+
+    def measure(self, frame: CameraFrame, attitude: AttitudeSample, height_agl_m: float) -> None:
+        self.calls.append(("measure", frame.t_s))
+
+    def remember(self, frame: CameraFrame, attitude: AttitudeSample, height_agl_m: float) -> None:
+        self.calls.append(("remember", frame.t_s))
+
+    def reset(self) -> None:
+        self.calls.append(("reset", -1.0))
 
 
 class ManualClock:
@@ -160,7 +180,8 @@ class Run:
     frame_times: np.ndarray
 
 
-def run_link(loss_s: float, end_s: float, ready_after: int) -> Run:
+def run_link(loss_s: float, end_s: float, ready_after: int, camera: Any = None,
+             calibrated_camera: Any = "calibrated camera", odometry: str = "gaps") -> Run:
     traj = synthetic("racetrack", end_s + 2.0, airspeed_mps=20.0, height_agl_m=100.0,
                      ground_elevation_amsl_m=LTP.h0_m, wind_ne_mps=(2.0, -1.5), seed=4)
     sensors = simulate_sensors(traj, SensorSpec(telemetry_latency_s=0.0, telemetry_jitter_s=0.0,
@@ -171,7 +192,7 @@ def run_link(loss_s: float, end_s: float, ready_after: int) -> Run:
                 if t <= end_s]
     clock = ManualClock()
     conn = FakeConnection(clock)
-    calibrator = StubCalibrator(ready_after)
+    calibrator = StubCalibrator(ready_after, camera=calibrated_camera)
     nominal, built = RecordingLocalizer("nominal"), []
 
     def make_localizer(camera: Any) -> RecordingLocalizer:
@@ -179,8 +200,9 @@ def run_link(loss_s: float, end_s: float, ready_after: int) -> Run:
         return built[-1]
 
     cal = LinkCalibration(lambda: calibrator, make_localizer, rate_hz=CALIB_RATE_HZ, threaded=False)
-    cfg = override(FbnavConfig(), "link.profile", "ardupilot-gps")
-    link = Link(cfg, conn, LTP, LTP.h0_m, localizer=nominal, clock=clock, calibration=cal)  # type: ignore[arg-type]
+    cfg = override(override(FbnavConfig(), "link.profile", "ardupilot-gps"), "vision.odometry", odometry)
+    link = Link(cfg, conn, LTP, LTP.h0_m, localizer=nominal, clock=clock, calibration=cal,  # type: ignore[arg-type]
+                camera=camera)
     frame_times = np.arange(0.5, end_s, 1.0 / FRAME_RATE_HZ)
     image = np.full((12, 16, 3), 128, np.uint8)
     k = 0
@@ -266,7 +288,7 @@ def test_gps_lost_before_ready_keeps_the_nominal_camera_and_says_so_once() -> No
     assert sum("calib not ready: nominal camera" in s for s in texts) == 1
     assert not any("calibration ready" in s for s in texts)
     assert run.link.localizer is run.nominal and not run.built
-    assert run.link._frame_shift_s == 0.0
+    assert run.link.frame_shift_s == 0.0
     assert run.calibrator.frame_times and max(run.calibrator.frame_times) < 8.0
     assert max(s.t_s for s in run.calibrator.samples) < 8.0 + 0.05
     assert max(run.nominal.times) > 12.0  # the nominal localiser keeps working after the loss
@@ -371,3 +393,44 @@ def test_a_failing_calibrator_ends_the_calibration_with_one_announcement() -> No
     assert "cannot build" in next(r["status"] for r in update.records if r["kind"] == "error")
     assert not cal.offer_frame(CameraFrame(5.0, image, 5))
     assert not cal.poll(7.0, False).events  # no "GPS lost" message after a failure
+
+
+def test_the_calibrated_camera_gets_a_fresh_odometer_and_no_pair_spans_the_handover(
+        monkeypatch: pytest.MonkeyPatch) -> None:
+    """GIVEN the link with a nominal camera (visual odometry on, a spy odometer per camera) and a
+    calibration that becomes ready before GPS is lost
+    WHEN the calibrated camera is handed over
+    THEN the odometer is rebuilt once, for the calibrated camera, at the first frame localised with
+    it: the nominal camera's odometer saw only unshifted frames, the calibrated one only frames
+    moved by the calibrated offset, each in capture order; with ``vision.odometry = "off"`` no
+    odometer is ever built."""
+    import logs.link
+
+    made: list[SpyOdometer] = []
+
+    def spy(config: FbnavConfig, camera: Any) -> SpyOdometer | None:
+        if config.vision.odometry == "off":
+            return None
+        made.append(SpyOdometer(camera))
+        return made[-1]
+
+    monkeypatch.setattr(logs.link, "make_odometer", spy)
+    run = run_link(LOSS_S, END_S, ready_after=6, camera="nominal camera",
+                   calibrated_camera="calibrated camera")
+    assert [o.camera for o in made] == ["nominal camera", "calibrated camera"]
+    assert run.link.nav.odometer is made[1]
+    before, after = ([t for kind, t in o.calls if kind != "reset"] for o in made)
+    assert len(before) > 10 and len(after) > 10
+    assert before == sorted(before) and after == sorted(after)
+    on_grid = np.min(np.abs(np.array(before)[:, None] - run.frame_times[None, :]), axis=1)
+    shifted = np.min(np.abs(np.array(after)[:, None] - (run.frame_times - OFFSET_S)[None, :]), axis=1)
+    assert np.all(on_grid < 1e-9) and np.all(shifted < 1e-9)
+    assert np.all(np.min(np.abs(np.array(after)[:, None] - run.frame_times[None, :]), axis=1) > 1e-3)
+    # each localiser saw the frames its camera's odometer was given; the first shifted frame
+    # (6.8 s) is older than the last nominal one (6.9 s): the navigator refuses it as late
+    assert before == run.nominal.times
+    assert after == [t for t in run.built[0].times if t > before[-1]]
+    assert len(after) >= len(run.built[0].times) - 1 and run.link.counts.frames_late <= 1
+    made.clear()
+    off = run_link(LOSS_S, END_S, ready_after=6, camera="nominal camera", odometry="off")
+    assert not made and off.link.nav.odometer is None and len(off.built[0].times) > 10

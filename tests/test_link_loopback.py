@@ -11,7 +11,9 @@ trajectory) is used by the assertions only.
 Scenarios (boot seconds): GPS drop at 6 s with a map gap (no imagery north of
 ``GAP_NORTH_M`` in the localiser's map: the turn at about 10–20 s), ardupilot-gps; GPS walking off
 at 2 m/s from 6 s, the fix staying 3D; extnav with GPS denied 6–13 s; px4 with GPS lost at 6 s; and
-``fbnav link`` itself recording to MCAP (exported back with UTC times). The edge cases (silence,
+``fbnav link`` itself recording to MCAP (exported back with UTC times); and the link's visual
+odometry with a localiser that never fixes, GPS lost at 6 s (on, against off = dead reckoning),
+at ``ODOMETRY_SCALE`` × real time. The edge cases (silence,
 malformed packets, a camera that stops) use a stand-in localiser in ``test_link_robustness.py``.
 Timing tolerances are autopilot seconds and include ``TIMING_MARGIN_S`` for thread scheduling at
 the scaled clock on a loaded machine.
@@ -40,6 +42,7 @@ from logs.sim.sensors import SimulatedSensors, simulate_sensors
 from logs.sim.simulate import SimulationPlan, plan_simulation, sub_seed, write_scenario
 from logs.video import open_frame_source
 from tests import link_peer as lp
+from tests.test_replay import NoFixLocalizer
 from vision.footprint import footprint_valid_fraction
 from vision.localize.robust import RobustLocalizer
 
@@ -163,6 +166,51 @@ def localizer(scenario: Scenario) -> RobustLocalizer:
 
 def rows_of(scenario: Scenario, sent: list[lp.Received]) -> list[tuple[float, float, float, float]]:
     return lp.gps_input_rows(sent, scenario.plan.geo_map.ltp)
+
+
+ODOMETRY_END_S = 31.0
+"""The odometry runs: GPS lost at ``LOSS_S``, then 25 s without any fix (the scenario ends at 32 s)."""
+ODOMETRY_SCALE = 5.0
+
+
+@dataclass(frozen=True)
+class NoFixRun:
+    """A link run whose localiser never fixes: the run, and its recording's ``/nav/solution`` and
+    ``/vision/odometry`` records."""
+
+    run: lp.Run
+    solutions: list[dict[str, Any]]
+    odometry: list[dict[str, Any]]
+
+    def errors(self, scenario: Scenario) -> np.ndarray:
+        """(t_s, |error| m, eph m) of every recorded solution from the GPS loss on."""
+        rows = [(s["t_s"], math.dist((s["north_m"], s["east_m"]), scenario.truth_ne(s["t_s"])),
+                 s["eph_m"]) for s in self.solutions if s["t_s"] >= LOSS_S]
+        return np.array(rows)
+
+
+def no_fix_run(scenario: Scenario, odometry: str, out: Path) -> NoFixRun:
+    """The link with ``vision.odometry = odometry``, the scenario's camera, a localiser that never
+    fixes and GPS lost at ``LOSS_S``, recording to ``out``."""
+    from logs.mcap_io import fbnav_recorder, read_messages
+
+    cfg = override(FbnavConfig(), "vision.odometry", odometry)
+    r = run(scenario, NoFixLocalizer(), cfg, scenario.sensors(gps_denied_from_s=LOSS_S),  # type: ignore[arg-type]
+            ODOMETRY_END_S, ODOMETRY_SCALE, camera=scenario.plan.camera, recorder=fbnav_recorder(out))
+    by_topic: dict[str, list[dict[str, Any]]] = {"/nav/solution": [], "/vision/odometry": []}
+    for m in read_messages(out, list(by_topic)):
+        by_topic[m.topic].append(m.decode())
+    return NoFixRun(r, by_topic["/nav/solution"], by_topic["/vision/odometry"])
+
+
+@pytest.fixture(scope="module")
+def odometry_on(scenario: Scenario, tmp_path_factory: pytest.TempPathFactory) -> NoFixRun:
+    return no_fix_run(scenario, "gaps", tmp_path_factory.mktemp("odometry") / "on.mcap")
+
+
+@pytest.fixture(scope="module")
+def odometry_off(scenario: Scenario, tmp_path_factory: pytest.TempPathFactory) -> NoFixRun:
+    return no_fix_run(scenario, "off", tmp_path_factory.mktemp("odometry") / "off.mcap")
 
 
 # --------------------------------------------------------------------------------------------------
@@ -324,7 +372,8 @@ def test_fbnav_link_command_records_and_the_recording_exports_with_utc(
         peer = ap.finish()
     assert not peer.errors
     assert not [m for m in peer.received if m.msg.get_type() in lp.POSITION_TYPES]
-    assert "fbnav link: ardupilot-gps" in capsys.readouterr().out
+    captured = capsys.readouterr()
+    assert "fbnav link: ardupilot-gps" in captured.out and " odometry displacements," in captured.err
     topics: dict[str, int] = {}
     for m in read_messages(record):
         topics[m.topic] = topics.get(m.topic, 0) + 1
@@ -340,3 +389,49 @@ def test_fbnav_link_command_records_and_the_recording_exports_with_utc(
     for row in rows:
         unix = datetime.fromisoformat(row["time_utc"].replace("Z", "+00:00")).timestamp()
         assert unix == pytest.approx(lp.BOOT_UNIX_S + float(row["t_s"]), abs=2e-3)
+
+
+def test_without_fixes_the_links_odometry_holds_the_estimate_better_than_dead_reckoning(
+        scenario: Scenario, odometry_on: NoFixRun, odometry_off: NoFixRun) -> None:
+    """GIVEN the scenario's video and camera, a localiser that never fixes (every frame is a gap),
+    GPS lost at 6 s, the default ``vision.odometry = "gaps"``
+    WHEN the link runs for 25 s after the loss (recording), and the same with the odometry off
+    (which is dead reckoning: no fix, no odometry)
+    THEN the link's navigator pairs the frames and fuses their displacements (diagnostics source
+    "vision_odometry"; each one recorded on /vision/odometry, about the 10 m a 0.5 s frame
+    interval flies); 25 s after the loss its error is at most 80 % of dead reckoning's and its
+    eph at most a quarter, its largest error after the loss below dead reckoning's final one, and
+    the error stays within 3 eph. Measured with ``filter.input_correlation_s`` 1 s / 0.1 s: error
+    11.7 / 10.1 m against 24.6 / 13.8 m (dead reckoning's depends on what 6 s of GPS on one
+    straight leg taught it), eph 10.3 / 6.5 m against 55 / 49 m. Without a fix the heading bias
+    is not observable, so the odometry slows the drift but cannot stop it."""
+    c = odometry_on.run.link.counts
+    assert c.fixes == 0 and c.frames_late == 0
+    moved = [o for o in odometry_on.odometry if o["d_north_m"] is not None]
+    # every frame after the first is paired (a few pairs fail: in the banked turn the tilted camera
+    # keeps too few tracks on the ground); measured 58 displacements of 62-63 frames
+    assert c.odometry_fused >= 0.7 * c.frames
+    assert c.odometry_fused + c.odometry_rejected == len(moved)  # one record per displacement
+    assert c.odometry_rejected <= 0.1 * len(moved)
+    assert all(5.0 < math.hypot(o["d_north_m"], o["d_east_m"]) < 15.0 for o in moved)
+    assert all(o["height_agl_m"] > 70.0 and o["frame_index"] >= 0 for o in odometry_on.odometry)
+    on, off = odometry_on.errors(scenario), odometry_off.errors(scenario)
+    assert on[-1, 0] > ODOMETRY_END_S - 1.0 and off[-1, 0] > ODOMETRY_END_S - 1.0
+    assert off[-1, 1] > 10.0  # dead reckoning really drifts here
+    assert on[-1, 1] <= 0.8 * off[-1, 1]
+    assert on[:, 1].max() <= off[-1, 1]
+    assert on[-1, 2] <= 0.25 * off[-1, 2]
+    assert np.all(on[:, 1] <= 3.0 * on[:, 2])
+
+
+def test_with_the_odometry_off_the_link_fuses_and_records_none(odometry_off: NoFixRun) -> None:
+    """GIVEN the same link run with ``vision.odometry = "off"`` (camera given, no fixes)
+    WHEN it runs for 25 s after the GPS loss
+    THEN its navigator has no odometer, fuses no displacement and records no /vision/odometry,
+    while it did take the frames and recorded its solution (dead reckoning)."""
+    link = odometry_off.run.link
+    c = link.counts
+    assert link.nav.odometer is None
+    assert c.odometry_fused == 0 and c.odometry_rejected == 0 and not odometry_off.odometry
+    assert c.frames > 50 and len(odometry_off.solutions) > 200
+    assert {s["mode"] for s in odometry_off.solutions if s["t_s"] > LOSS_S + 2.0} == {"DEAD_RECKONING"}

@@ -9,6 +9,7 @@
 ``--duration``), printing every announcement; see docs/autopilot.md for the autopilot side.
 ``--calibrate-online`` calibrates the camera mount and clock offset while GPS is healthy and
 switches to the calibrated camera once it is ready (logs/link_calibration.py, docs/calibration.md).
+Frames without a fix are paired by the visual odometry (``vision.odometry``, as in ``fbnav replay``).
 """
 
 from __future__ import annotations
@@ -115,7 +116,7 @@ def run(args: argparse.Namespace) -> int:
                                          applied_offset_s=0.0 if args.video.isdigit() else args.video_offset)
     link = Link(config, connection, geo_map.ltp, geo_map.ground_elevation_amsl_m, localizer=localizer,
                 clock=clock, sysid=args.sysid, compid=args.compid, recorder=recorder,
-                calibration=calibration, on_event=_print_event)
+                calibration=calibration, on_event=_print_event, camera=camera)
     link.frames = _frames(args, link.boot_now, clock.scale,
                           (camera.width, camera.height), config.replay.frame_rate_hz)
     print(f"fbnav link: {config.link.profile} on {args.autopilot}, gate {config.link.gate_m:g} m, "
@@ -134,6 +135,7 @@ def run(args: argparse.Namespace) -> int:
     counts, stats = link.report()
     print(f"fbnav link: {stats.received} messages ({stats.malformed} malformed, {stats.other_sources} "
           f"from other sources, {stats.commands_ignored} commands ignored), {counts.frames} frames, "
-          f"{counts.fixes} fixes, {counts.outputs} position outputs, {counts.statustexts} announcements",
+          f"{counts.fixes} fixes, {counts.odometry_fused} odometry displacements, {counts.outputs} "
+          f"position outputs, {counts.statustexts} announcements",
           file=sys.stderr)
     return 0
