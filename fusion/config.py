@@ -82,6 +82,7 @@ class VisionConfig:
     feature_cache_dir: str = _f("", "folder of map feature indexes (empty: $XDG_CACHE_HOME/fbnav/feature-index, else ~/.cache/fbnav/feature-index)")
     dem: str = _f("", "terrain under the map: GeoTIFF DEM (m AMSL) or builtin:slope?.../builtin:hill?...; empty = flat; see docs/terrain.md")
     consistency: bool = _f(True, "robust matcher: inflate each fix covariance for correlated feature errors (vision/localize/consistency.py, fitted on tuning seeds only; docs/experiments.md); false: the raw solve covariance")
+    residual_scale: bool = _f(True, "robust matcher, with vision.consistency: scale each fix covariance by its inliers' reprojection RMS, (rms / 2.74 px) ** 1.02 within [0.25, 10] (fitted on tuning seeds; vision/localize/consistency.py): fixes with large residuals are the overconfident ones")
     odometry: str = _f("gaps", "closed loop: frame-to-frame visual odometry (the camera's displacement between consecutive frames, tracked on the ground texture; vision/odometry.py) fused as a wind measurement so stretches without map fixes drift less — gaps: only on frames that gave no fused fix (costs time only there), always: every frame, off (docs/fusion.md)", choices=("off", "gaps", "always"))
     slope_check: bool = _f(False, "without a DEM, test accepted fixes for a slope the flat ground model cannot explain and warn once (TerrainSlopeWarning; costs a re-solve per fix; docs/terrain.md)")
 
@@ -109,8 +110,8 @@ class FilterConfig:
     reset_after_rejected_s: float = _f(5.0, "reset to vision after this long of consistently rejected fixes", "s", min=0.5, max=600.0)
     lost_eph_m: float = _f(200.0, "mode LOST (and relocalisation) above this eph", "m", min=1.0, max=100000.0)
     dead_reckoning_after_s: float = _f(3.0, "mode DEAD_RECKONING when no fix was fused for this long", "s", min=0.1, max=600.0)
-    input_correlation_s: float = _f(1.0, "correlation time of the airspeed and AHRS yaw input errors not in the heading-bias state (process noise 2 sigma^2 tau per second; docs/fusion.md)", "s", min=0.01, max=60.0)
-    vision_fix_correlation_s: float = _f(0.0, "correlation time of vision fix errors (overlapping frames, shared attitude error): a fix dt after the previous one has its covariance scaled by coth(dt / 2 tau); 0: fixes independent (docs/fusion.md)", "s", min=0.0, max=600.0)
+    input_correlation_s: float = _f(0.1, "correlation time of the airspeed and AHRS yaw input errors not in the heading-bias state (process noise 2 sigma^2 tau per second; 1 s before session 7; docs/fusion.md)", "s", min=0.01, max=60.0)
+    vision_fix_correlation_s: float = _f(0.4, "correlation time of vision fix errors (overlapping frames, shared attitude error): a fix dt after the previous one has its covariance scaled by coth(dt / 2 tau); 0: fixes independent (0 before session 7; docs/fusion.md)", "s", min=0.0, max=600.0)
     adaptive_fix_noise: bool = _f(True, "scale each vision fix's covariance by the covariance-matching estimate from the last fused fixes' innovations (inflate only; fusion/adaptive.py, docs/fusion.md)")
     adaptive_fix_window: int = _f(50, "fused vision fixes in the adaptive scale's window", "", min=2, max=100000)
     adaptive_fix_max_scale: float = _f(10.0, "largest adaptive scale of a vision fix's covariance", "", min=1.0, max=1000.0)

@@ -30,7 +30,7 @@ Process noise (:class:`ProcessNoise`, from :class:`fusion.config.SensorConfig`):
 
 - airspeed noise σ_v and AHRS yaw noise σ_ψ are input errors modelled as first-order Gauss–Markov
   processes with correlation time τ (``config.filter.input_correlation_s``, default
-  ``INPUT_CORRELATION_S`` = 1 s; docs/fusion.md says what it does to consistency). For steps
+  ``INPUT_CORRELATION_S`` = 0.1 s; docs/fusion.md says what it does to consistency). For steps
   longer than about τ the position error they cause is a random walk with spectral density
   ``2 σ² τ``: position variance grows by ``dt · 2 σ_v² τ · (s cos θ)²`` along the flight direction and by
   ``dt · 2 σ_ψ² τ · (s TAS cos θ)²`` across it. σ_v is applied to the true airspeed (the EAS→TAS

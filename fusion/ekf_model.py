@@ -30,7 +30,7 @@ STATE_NAMES = (
     "airspeed_scale",
 )
 
-INPUT_CORRELATION_S = 1.0
+INPUT_CORRELATION_S = 0.1
 """Correlation time τ of the airspeed and yaw input errors (seconds), see :mod:`fusion.ekf`: the
 default of ``config.filter.input_correlation_s`` (the navigator and the smoother pass the
 configured value)."""

@@ -9,7 +9,7 @@ from __future__ import annotations
 import math
 import time
 from collections import deque
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
 import numpy as np
 
@@ -94,7 +94,8 @@ def make_localizer(config: FbnavConfig, geo_map: GeoMap, camera: CameraModel) ->
     if v.consistency:
         from vision.localize.consistency import DEFAULT_MODEL, ConsistentLocalizer
 
-        inner = ConsistentLocalizer(inner, DEFAULT_MODEL, source=source)
+        model = DEFAULT_MODEL if v.residual_scale else replace(DEFAULT_MODEL, rms_reference_px=0.0)
+        inner = ConsistentLocalizer(inner, model, source=source)
     return inner
 
 

@@ -114,12 +114,17 @@ def test_terrain_localizer_removes_the_slope_bias(world) -> None:
 
 def test_terrain_fixes_get_the_correlated_feature_correction(world) -> None:
     """Over a DEM the correction reads the terrain solve's registration: same position, a
-    covariance never smaller than the solve's and larger where the inliers cluster."""
+    covariance never smaller than the solve's and larger where the inliers cluster; the residual
+    scale then multiplies it by the terrain solve's own reprojection RMS factor."""
+    import dataclasses
+
     from vision.localize.consistency import DEFAULT_MODEL
 
     shots, loc, cam = world["shots"], world["loc"], world["camera"]
     tl = TerrainLocalizer(loc, world["terrain"], cam)
-    corrected = ConsistentLocalizer(tl, DEFAULT_MODEL, source=tl)
+    no_rms = dataclasses.replace(DEFAULT_MODEL, rms_reference_px=0.0)
+    corrected = ConsistentLocalizer(tl, no_rms, source=tl)
+    full = ConsistentLocalizer(tl, DEFAULT_MODEL, source=tl)
     grew = 0
     for k, s in enumerate(shots[:4]):
         prior = _prior(s, np.random.default_rng(100 + k))
@@ -130,6 +135,10 @@ def test_terrain_fixes_get_the_correlated_feature_correction(world) -> None:
         assert (got.north_m, got.east_m, got.yaw_rad) == (raw.north_m, raw.east_m, raw.yaw_rad)
         assert np.linalg.eigvalsh(got.covariance - raw.covariance).min() > -1e-12
         grew += int(np.trace(got.covariance[:2, :2]) > 1.01 * np.trace(raw.covariance[:2, :2]))
+        scaled = full.locate(CameraFrame(0.0, s.slope_image), prior)
+        assert isinstance(scaled, VisionFix)
+        factor = DEFAULT_MODEL.residual_scale(float(tl.last.solution.rms_px))
+        assert scaled.covariance == pytest.approx(factor * got.covariance, rel=1e-9)
     assert grew >= 1
 
 

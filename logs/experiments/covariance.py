@@ -239,7 +239,8 @@ def corrected_covs(records: Sequence[CovRecord], model: ConsistencyModel) -> lis
         if r.fixed:
             s = r.fit_sample()
             out.append(model.covariance(s.covariance_full, s.ground_ne_m, s.attitude_sigmas,
-                                        s.pixel_covariance, s.fix_covariance))
+                                        s.pixel_covariance, s.fix_covariance)
+                       * model.residual_scale(r.rms_px))
     return out
 
 

@@ -30,6 +30,16 @@ confident than the solve claimed. ``L`` and ``alpha`` are the only parameters; t
 by maximum likelihood of the north/east errors on the **tuning seeds only** (:func:`fit_model`;
 seeds, scenario and command in :data:`DEFAULT_MODEL`'s comment) and checked on unseen seeds.
 
+Residual scale (session 7, ``vision.residual_scale``). After that correction the fixes were
+still overconfident where their inliers' reprojection RMS is large and conservative where it is
+small: on the closed-loop tuning runs (ALFA seed 101 at every appearance level, the lawnmower
+seed 202 at ``perturbed`` and ``hard``) the median NEES rose about in proportion to the RMS
+(0.23 of its chi-square median at 1–2 px, 1.0 at 3–4 px, 1.8 above 6 px). So each corrected
+covariance is multiplied by ``(rms / rms_reference_px) ** rms_exponent`` (clipped to
+:data:`RESIDUAL_SCALE_LIMITS`), fitted by :func:`fit_residual_scale` (a 95 % quantile regression)
+on those tuning runs' fixes only; ``fbnav experiment residual-scale`` re-scores it on any runs
+and refits it on the tuning seeds as a check (docs/results.md).
+
 Use: :class:`ConsistentLocalizer` wraps a :class:`~vision.localize.robust.RobustLocalizer` (it
 reads the registration the localiser keeps in ``last``); :meth:`ConsistencyModel.correct` does
 the same for one fix. Frames and units of ``docs/conventions.md`` (NED metres, radians).
@@ -79,19 +89,44 @@ def effective_fraction(ground_ne_m: ArrayLike, correlation_m: float) -> float:
     return float(min(1.0, n / total))
 
 
+RESIDUAL_SCALE_LIMITS = (0.25, 10.0)
+"""The residual scale (:meth:`ConsistencyModel.residual_scale`) is clipped to this range: outside
+the fitted data's RMS range an extrapolated power law is not evidence."""
+
+
 @dataclass(frozen=True, slots=True)
 class ConsistencyModel:
     """Correlated-feature-error correction (module docstring): ``correlation_m`` = L (m),
-    ``alpha`` the residual global variance factor (>= 1 means inflate)."""
+    ``alpha`` the residual global variance factor (>= 1 means inflate); ``rms_reference_px`` and
+    ``rms_exponent`` the residual scale ``(rms / rms_reference_px) ** rms_exponent`` applied to
+    the corrected covariance (module docstring, *Residual scale*; ``rms_reference_px`` = 0: off).
+    """
 
     correlation_m: float = 0.0
     alpha: float = 1.0
+    rms_reference_px: float = 0.0
+    rms_exponent: float = 1.0
 
     def __post_init__(self) -> None:
         if not (math.isfinite(self.correlation_m) and self.correlation_m >= 0.0):
             raise InputError(f"consistency model: correlation_m {self.correlation_m} must be >= 0")
         if not (math.isfinite(self.alpha) and self.alpha > 0.0):
             raise InputError(f"consistency model: alpha {self.alpha} must be > 0")
+        if not (math.isfinite(self.rms_reference_px) and self.rms_reference_px >= 0.0):
+            raise InputError(f"consistency model: rms_reference_px {self.rms_reference_px} "
+                             "must be >= 0 (0: off)")
+        if not (math.isfinite(self.rms_exponent) and 0.0 <= self.rms_exponent <= 4.0):
+            raise InputError(f"consistency model: rms_exponent {self.rms_exponent} must be in "
+                             "[0, 4]")
+
+    def residual_scale(self, rms_px: float) -> float:
+        """The covariance factor for a fix whose inliers' reprojection RMS is ``rms_px`` (px):
+        ``(rms / rms_reference_px) ** rms_exponent`` clipped to :data:`RESIDUAL_SCALE_LIMITS`;
+        1 when the scale is off or the RMS is not a positive finite number."""
+        if self.rms_reference_px == 0.0 or not (math.isfinite(rms_px) and rms_px > 0.0):
+            return 1.0
+        lo, hi = RESIDUAL_SCALE_LIMITS
+        return float(min(max((rms_px / self.rms_reference_px) ** self.rms_exponent, lo), hi))
 
     def covariance(self, covariance_full: ArrayLike, ground_ne_m: ArrayLike,
                    attitude_sigmas: tuple[float, float, float] | None,
@@ -121,6 +156,7 @@ class ConsistencyModel:
             cov = self.covariance(sol.covariance_full, ground, None, sol.covariance,
                                   fix.covariance / getattr(registration, "covariance_scale", 1.0))
         cov = cov * getattr(registration, "covariance_scale", 1.0)  # a retry's (robust.py)
+        cov = cov * self.residual_scale(float(getattr(sol, "rms_px", math.nan)))
         return VisionFix(fix.t_s, fix.north_m, fix.east_m, cov, fix.yaw_rad, fix.quality,
                          fix.height_agl_m)
 
@@ -154,7 +190,8 @@ def scaled_covariance(k: float, covariance_full: ArrayLike,
     return out
 
 
-DEFAULT_MODEL = ConsistencyModel(correlation_m=1.5, alpha=0.7937)
+DEFAULT_MODEL = ConsistencyModel(correlation_m=1.5, alpha=0.7937, rms_reference_px=2.74,
+                                 rms_exponent=1.02)
 """Maximum likelihood on the tuning seeds 1 and 2 of ``alfa_turku_perturbed`` at simulator noise
 1.0 (every 10th frame: 123 fixes), grid :data:`CORRELATION_GRID_M` x :data:`ALPHA_GRID`::
 
@@ -163,7 +200,13 @@ DEFAULT_MODEL = ConsistencyModel(correlation_m=1.5, alpha=0.7937)
 
 Checked (never fitted) on seeds 3, 4, 5 and at 0x / 1.5x noise: ``docs/experiments.md``. It was
 fitted at one appearance level (``perturbed``) and 40 m AGL; at ``same`` it is conservative (no
-scene change there), at ``hard`` measure before trusting it."""
+scene change there), at ``hard`` measure before trusting it.
+
+The residual scale ``(rms / 2.74 px) ** 1.02`` (module docstring) was fitted by
+:func:`fit_residual_scale` on the 7 299 fixes of the closed-loop tuning runs at commit ``08840a3``
+(``fbnav experiment closed-loop --scenario alfa_turku --seeds 101 --levels same mild perturbed
+hard`` and ``--scenario lawnmower_turku --seeds 202 --levels perturbed hard``, the residual scale
+off); ``fbnav experiment residual-scale`` refits it on the tuning seeds as a check."""
 
 
 class ConsistentLocalizer:
@@ -252,3 +295,47 @@ def fit_model(samples: Sequence[FitSample],
                 best = (nll, ConsistencyModel(float(L), float(a)))
     assert best is not None
     return best[1]
+
+
+RESIDUAL_EXPONENT_GRID = tuple(float(p) for p in np.round(np.arange(0.05, 2.5001, 0.01), 2))
+
+
+def fit_residual_scale(nees: ArrayLike, rms_px: ArrayLike, coverage: float = 0.95,
+                       exponent_grid: Sequence[float] = RESIDUAL_EXPONENT_GRID
+                       ) -> tuple[float, float]:
+    """``(rms_reference_px, rms_exponent)`` that put ``coverage`` of the fixes inside their
+    ``coverage`` ellipse *whatever their RMS*: a linear quantile regression of ``log NEES`` on
+    ``log rms`` (fit on tuning seeds only).
+
+    ``nees`` are the fixes' 2-D north/east NEES under the covariance *without* the residual
+    scale, ``rms_px`` their reprojection RMS. The scale ``f = (rms / r) ** p`` makes
+    ``NEES / f`` have its ``coverage`` quantile at the 2-DoF chi-square quantile. For each ``p``
+    the intercept is that quantile of ``log NEES - p log rms`` (exact for a fixed slope); ``p``
+    minimises the pinball loss. Why a quantile and not maximum likelihood: the errors are
+    heavy-tailed (a few false registrations), and the Gaussian likelihood chases them; the
+    filter needs the ellipses' coverage right.
+    """
+    n = np.asarray(nees, dtype=float).ravel()
+    r = np.asarray(rms_px, dtype=float).ravel()
+    if n.shape != r.shape:
+        raise InputError(f"residual fit: {n.size} NEES values for {r.size} RMS values")
+    if not 0.5 <= coverage < 1.0:
+        raise InputError(f"residual fit: coverage {coverage} must be in [0.5, 1)")
+    ok = np.isfinite(n) & (n > 0.0) & np.isfinite(r) & (r > 0.0)
+    if int(ok.sum()) < 30:
+        raise InputError(f"residual fit: {int(ok.sum())} usable fixes is too few (need >= 30)")
+    y, x = np.log(n[ok]), np.log(r[ok])
+    target = math.log(-2.0 * math.log(1.0 - coverage))  # 2-DoF chi-square quantile
+    best: tuple[float, float, float] | None = None
+    for p in exponent_grid:
+        if p <= 0.0:
+            raise InputError(f"residual fit: exponent grid value {p} must be > 0")
+        z = y - p * x
+        c = float(np.quantile(z, coverage))
+        res = z - c
+        loss = float(np.sum(np.maximum(coverage * res, (coverage - 1.0) * res)))
+        if best is None or loss < best[0]:
+            best = (loss, float(p), c)
+    assert best is not None
+    _, p, c = best
+    return float(math.exp((target - c) / p)), p

@@ -1,0 +1,202 @@
+"""``fbnav experiment residual-scale``: do the vision fixes' ellipses hold whatever their residuals?
+
+The robust matcher's fixes are overconfident exactly where their inliers' reprojection RMS is
+large (a poor registration on changed imagery) and conservative where it is small (session 7,
+docs/results.md). :class:`vision.localize.consistency.ConsistencyModel` scales each fix covariance
+by ``(rms / r) ** p``. This experiment replays the closed-loop benchmark runs (cached in the work
+folder exactly as ``fbnav experiment closed-loop`` caches them, so both share their replays), reads
+every fix of ``/vision/fix_info`` against the truth, divides out the residual scale the run applied
+(when ``vision.residual_scale`` was on), and reports per run the fixes' own 95 % coverage without
+the scale, with the committed model, and with the model refitted on the **tuning seeds only**
+(:data:`logs.experiments._fusion_common.TUNING_SEEDS`;
+:func:`vision.localize.consistency.fit_residual_scale`) — the refit checks the committed
+constants, it never replaces them.
+
+Usage::
+
+    fbnav experiment residual-scale [--scenario alfa_turku lawnmower_turku]
+        [--levels same mild perturbed hard] [--seeds ...] [--work DIR] [--config FILE]
+        [--fresh] [--json OUT.json]
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import math
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+from numpy.typing import NDArray
+
+from fusion.config import FbnavConfig
+from fusion.errors import InputError
+from logs import mcap_io as ch
+from logs.evaluate import load_truth_csv, run_frame, truth_at
+from logs.experiments._fusion_common import (
+    TUNING_SEEDS,
+    fmt,
+    markdown_table,
+    replay_and_evaluate,
+    run_path,
+    scenario_name,
+    simulated_folder,
+)
+from logs.experiments.closed_loop import (
+    DEFAULT_SEEDS,
+    add_common_arguments,
+    config_from_args,
+    write_json,
+)
+from vision.localize.consistency import DEFAULT_MODEL, ConsistencyModel, fit_residual_scale
+
+FloatArray = NDArray[np.float64]
+CHI2_95_2DOF = -2.0 * math.log(0.05)
+
+
+@dataclass(frozen=True, slots=True)
+class RunFixes:
+    """One run's fixes: 2-D NEES without the residual scale, and their reprojection RMS (px)."""
+
+    scenario: str
+    seed: int
+    family: str
+    nees_raw: FloatArray
+    rms_px: FloatArray
+
+    @property
+    def tuning(self) -> bool:
+        return TUNING_SEEDS.get(self.family) == self.seed
+
+
+@dataclass(frozen=True, slots=True)
+class ResidualRecord:
+    """Fixes' own 95 % coverage of one run without the scale, committed, refitted."""
+
+    scenario: str
+    seed: int
+    role: str
+    fixes: int
+    median_rms_px: float | None
+    coverage_raw: float | None
+    coverage_committed: float | None
+    coverage_refit: float | None
+    median_scale_committed: float | None
+
+    def as_dict(self) -> dict[str, Any]:
+        return dataclasses.asdict(self)
+
+
+def fixes_of_run(mcap_path: Path, truth_csv: Path, applied: ConsistencyModel | None
+                 ) -> tuple[FloatArray, FloatArray]:
+    """NEES (without the residual scale ``applied`` by the run, if any) and RMS of every fix."""
+    truth = load_truth_csv(truth_csv)
+    ltp = run_frame(mcap_path)
+    rows = [m.decode() for m in ch.read_messages(mcap_path, [ch.VISION_FIX_INFO],
+                                                 allow_truncated=True)]
+    rows = [r for r in rows if r.get("reprojection_rms_px") is not None]
+    if not rows:
+        return np.zeros(0), np.zeros(0)
+    t = np.array([r["t_s"] for r in rows], dtype=float)
+    ne = np.array([[r["north_m"], r["east_m"]] for r in rows], dtype=float)
+    rms = np.array([r["reprojection_rms_px"] for r in rows], dtype=float)
+    true_ne, ok = truth_at(truth, ltp, t)
+    nees = np.full(len(rows), np.nan)
+    for i, r in enumerate(rows):
+        if not ok[i]:
+            continue
+        c = np.asarray(r["covariance"], dtype=float)
+        d = int(round(math.sqrt(c.size)))
+        P = c.reshape(d, d)[:2, :2]
+        if applied is not None:
+            P = P / applied.residual_scale(float(rms[i]))
+        e = ne[i] - true_ne[i]
+        nees[i] = float(e @ np.linalg.solve(P, e))
+    keep = np.isfinite(nees)
+    return nees[keep], rms[keep]
+
+
+def coverage(nees: FloatArray, rms: FloatArray, model: ConsistencyModel | None) -> float | None:
+    """Fraction of fixes inside their 95 % ellipse under ``model``'s residual scale (None: raw)."""
+    if nees.size == 0:
+        return None
+    f = np.ones_like(nees) if model is None else np.array([model.residual_scale(float(r))
+                                                           for r in rms])
+    return float(np.mean(nees / f <= CHI2_95_2DOF))
+
+
+def collect(families: list[str], levels: list[str], seeds: list[int] | None, work: Path,
+            config: FbnavConfig, fresh: bool = False) -> list[RunFixes]:
+    """Replay (or reuse) every (family, level, seed) closed loop and read its fixes."""
+    if config.vision.matcher != "robust" or not config.vision.consistency:
+        raise InputError("residual-scale: needs vision.matcher = robust with vision.consistency")
+    applied = DEFAULT_MODEL if config.vision.residual_scale else None
+    out = []
+    for family in families:
+        for level in levels:
+            for seed in seeds or DEFAULT_SEEDS[family]:
+                name = scenario_name(family, level)
+                folder = simulated_folder(work, name, seed)
+                mcap = run_path(work, folder, config)
+                replay_and_evaluate(folder, config, mcap, fresh=fresh)
+                nees, rms = fixes_of_run(mcap, folder / "truth.csv", applied)
+                out.append(RunFixes(name, seed, family, nees, rms))
+    return out
+
+
+def records(runs: list[RunFixes], refit: ConsistencyModel | None) -> list[ResidualRecord]:
+    out = []
+    for r in runs:
+        scale = [DEFAULT_MODEL.residual_scale(float(x)) for x in r.rms_px]
+        out.append(ResidualRecord(
+            r.scenario, r.seed, "tuning" if r.tuning else "unseen", int(r.nees_raw.size),
+            float(np.median(r.rms_px)) if r.rms_px.size else None,
+            coverage(r.nees_raw, r.rms_px, None), coverage(r.nees_raw, r.rms_px, DEFAULT_MODEL),
+            coverage(r.nees_raw, r.rms_px, refit) if refit is not None else None,
+            float(np.median(scale)) if scale else None))
+    return out
+
+
+def refit_on_tuning(runs: list[RunFixes]) -> ConsistencyModel | None:
+    """The residual scale refitted on the tuning seeds' fixes (None when there are none)."""
+    tune = [r for r in runs if r.tuning]
+    if not tune:
+        return None
+    ref, p = fit_residual_scale(np.concatenate([r.nees_raw for r in tune]),
+                                np.concatenate([r.rms_px for r in tune]))
+    return dataclasses.replace(DEFAULT_MODEL, rms_reference_px=ref, rms_exponent=p)
+
+
+HEADER = ["scenario", "seed", "fixes", "median RMS (px)", "fixes' own 95 % coverage: no scale",
+          "committed scale", "refitted scale", "median committed scale"]
+
+
+def table(recs: list[ResidualRecord]) -> str:
+    rows = [[f"`{r.scenario}`", f"{r.seed} ({r.role})", str(r.fixes), fmt(r.median_rms_px),
+             fmt(r.coverage_raw), fmt(r.coverage_committed), fmt(r.coverage_refit),
+             fmt(r.median_scale_committed)] for r in recs]
+    return markdown_table(HEADER, rows)
+
+
+def add_parser(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
+    p = sub.add_parser("residual-scale", help="the vision fixes' own coverage against their "
+                       "reprojection RMS, the residual scale refitted on tuning seeds (simulated)")
+    add_common_arguments(p, scenarios=("alfa_turku", "lawnmower_turku"))
+    p.set_defaults(func=run)
+
+
+def run(args: argparse.Namespace) -> int:
+    runs = collect(args.scenario, args.levels, args.seeds, args.work, config_from_args(args),
+                   fresh=args.fresh)
+    refit = refit_on_tuning(runs)
+    recs = records(runs, refit)
+    m = DEFAULT_MODEL
+    print(f"\nSimulated (closed-loop fbnav replay). Committed residual scale: (rms / "
+          f"{m.rms_reference_px:g} px) ** {m.rms_exponent:g}" + (
+              f"; refitted on the tuning seeds: (rms / {refit.rms_reference_px:.2f} px) ** "
+              f"{refit.rms_exponent:.2f}" if refit is not None else "; no tuning seed given") + "\n")
+    print(table(recs))
+    write_json(args.json, recs)
+    return 0

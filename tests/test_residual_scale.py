@@ -1,0 +1,126 @@
+"""The vision fixes' residual scale: ``ConsistencyModel.residual_scale``, its quantile fit, the
+wrapper applying it, and ``fbnav experiment residual-scale``'s scoring (synthetic fixes)."""
+
+from __future__ import annotations
+
+import math
+from types import SimpleNamespace
+
+import numpy as np
+import pytest
+
+from fusion.errors import InputError
+from fusion.localizer import LocalizerPrior
+from fusion.types import CameraFrame, VisionFix
+from logs.experiments.residual_scale import RunFixes, coverage, records, refit_on_tuning
+from vision.localize.consistency import (
+    DEFAULT_MODEL,
+    RESIDUAL_SCALE_LIMITS,
+    ConsistencyModel,
+    ConsistentLocalizer,
+    fit_residual_scale,
+)
+
+
+def _power_law_fixes(seed: int, n: int, reference_px: float, exponent: float
+                     ) -> tuple[np.ndarray, np.ndarray]:
+    """2-D NEES of fixes whose true covariance is ``(rms / reference) ** exponent`` times the
+    claimed one (identity), RMS log-uniform over 1–8 px."""
+    rng = np.random.default_rng(seed)
+    rms = np.exp(rng.uniform(0.0, math.log(8.0), n))
+    f = (rms / reference_px) ** exponent
+    e = rng.standard_normal((n, 2)) * np.sqrt(f)[:, None]
+    return np.sum(e * e, axis=1), rms
+
+
+def test_residual_scale_is_a_clipped_power_law_and_off_at_zero_reference() -> None:
+    m = ConsistencyModel(1.5, 0.8, rms_reference_px=3.0, rms_exponent=1.0)
+    assert m.residual_scale(6.0) == pytest.approx(2.0)
+    assert m.residual_scale(1.5) == pytest.approx(0.5)
+    assert m.residual_scale(0.01) == RESIDUAL_SCALE_LIMITS[0]
+    assert m.residual_scale(1e4) == RESIDUAL_SCALE_LIMITS[1]
+    assert m.residual_scale(math.nan) == 1.0 and m.residual_scale(0.0) == 1.0
+    assert ConsistencyModel(1.5, 0.8).residual_scale(6.0) == 1.0  # reference 0: off
+    with pytest.raises(InputError, match="rms_reference_px"):
+        ConsistencyModel(1.5, 0.8, rms_reference_px=-1.0)
+    with pytest.raises(InputError, match="rms_exponent"):
+        ConsistencyModel(1.5, 0.8, rms_reference_px=3.0, rms_exponent=math.inf)
+
+
+def test_fit_recovers_the_power_law_of_synthetic_fixes() -> None:
+    nees, rms = _power_law_fixes(3, 1500, 3.0, 1.2)
+    ref, p = fit_residual_scale(nees, rms)
+    # 1500 fixes: over 40 seeds the fit's spread was 0.062 in p and 0.093 px in r (4 sigma here)
+    assert p == pytest.approx(1.2, abs=0.25)
+    assert ref == pytest.approx(3.0, abs=0.37)
+    # and the scaled ellipses hold 95 % within 4 binomial sigmas, for small and large RMS alike
+    m = ConsistencyModel(rms_reference_px=ref, rms_exponent=p)
+    f = np.array([m.residual_scale(float(r)) for r in rms])
+    chi2 = -2.0 * math.log(0.05)
+    for sel in (rms < 2.8, rms >= 2.8):
+        inside = float(np.mean(nees[sel] / f[sel] <= chi2))
+        assert inside == pytest.approx(0.95, abs=4.0 * math.sqrt(0.95 * 0.05 / sel.sum()))
+    # without the scale the large-RMS fixes are overconfident
+    assert float(np.mean(nees[rms >= 4.0] <= chi2)) < 0.85
+
+
+def test_fit_refuses_too_few_or_mismatched_fixes() -> None:
+    nees, rms = _power_law_fixes(4, 100, 3.0, 1.0)
+    with pytest.raises(InputError, match="too few"):
+        fit_residual_scale(nees[:10], rms[:10])
+    with pytest.raises(InputError, match="RMS values"):
+        fit_residual_scale(nees, rms[:-1])
+    with pytest.raises(InputError, match="coverage"):
+        fit_residual_scale(nees, rms, coverage=1.0)
+    nees[:80] = np.nan  # NaN fixes are not usable
+    with pytest.raises(InputError, match="too few"):
+        fit_residual_scale(nees, rms)
+
+
+class _Robust:
+    """Keeps a registration in ``last`` like the robust matcher (attitude held: 3×3 solve)."""
+
+    name = "robust"
+
+    def __init__(self, rms_px: float) -> None:
+        self.rms_px = rms_px
+        self.last: object | None = None
+
+    def locate(self, frame: CameraFrame, prior: LocalizerPrior) -> VisionFix:
+        cov = np.diag([0.04, 0.09, 1e-5])
+        sol = SimpleNamespace(north_m=1.0, east_m=2.0, attitude_solved=False,
+                              covariance_full=cov, covariance=cov, rms_px=self.rms_px)
+        self.last = SimpleNamespace(solution=sol, ground_ne_m=np.array([[0.0, 0.0], [50.0, 0.0]]),
+                                    inliers=np.ones(2, bool))
+        return VisionFix(frame.t_s, 1.0, 2.0, cov, 0.1)
+
+
+def test_consistent_localizer_multiplies_the_fix_covariance_by_the_residual_scale() -> None:
+    prior = LocalizerPrior(0.0, 0.0, 0.0, np.eye(2), 0.0, 0.0, 0.0, 100.0, 0.01, 0.01, 0.05, 2.0)
+    frame = CameraFrame(0.0, np.zeros((4, 4), np.uint8))
+    base = ConsistencyModel(correlation_m=0.0, alpha=1.0)  # no correlated-feature inflation
+    scaled = ConsistencyModel(0.0, 1.0, rms_reference_px=2.0, rms_exponent=1.0)
+    plain = ConsistentLocalizer(_Robust(6.0), base).locate(frame, prior)
+    fix = ConsistentLocalizer(_Robust(6.0), scaled).locate(frame, prior)
+    assert isinstance(plain, VisionFix) and isinstance(fix, VisionFix)
+    assert fix.covariance == pytest.approx(3.0 * plain.covariance, rel=1e-12)
+    assert (fix.north_m, fix.east_m, fix.yaw_rad) == (plain.north_m, plain.east_m, plain.yaw_rad)
+
+
+def test_experiment_scores_raw_committed_and_refitted_coverage() -> None:
+    nees, rms = _power_law_fixes(5, 1200, DEFAULT_MODEL.rms_reference_px,
+                                 DEFAULT_MODEL.rms_exponent)
+    runs = [RunFixes("alfa_turku_hard", 101, "alfa_turku", nees[:600], rms[:600]),
+            RunFixes("alfa_turku_hard", 303, "alfa_turku", nees[600:], rms[600:])]
+    refit = refit_on_tuning(runs)
+    assert refit is not None
+    recs = records(runs, refit)
+    assert [r.role for r in recs] == ["tuning", "unseen"]
+    tol = 4.0 * math.sqrt(0.95 * 0.05 / 600)
+    for r in recs:
+        assert r.fixes == 600
+        assert r.coverage_committed == pytest.approx(0.95, abs=tol)
+        assert r.coverage_refit == pytest.approx(0.95, abs=tol)
+        assert r.coverage_raw is not None and r.coverage_raw < r.coverage_committed
+    assert coverage(np.zeros(0), np.zeros(0), None) is None
+    assert refit_on_tuning(runs[1:]) is None  # no tuning seed: nothing is refitted
