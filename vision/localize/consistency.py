@@ -25,8 +25,9 @@ information:
 
 With the attitude held fixed (3×3 solve), ``P' = P + (k - 1) P_px`` with ``P_px`` the solve's
 pixel-only covariance (the attitude inflation is kept as it was). ``alpha`` is a residual global
-factor; clamping ``k`` at 1 (:func:`inflation`) means the correction never makes a fix more
-confident than the solve claimed. ``L`` and ``alpha`` are the only parameters; they were fitted
+factor; clamping ``k`` at 1 (:func:`inflation`) means this correction never makes a fix more
+confident than the solve claimed (the residual scale below can, for fixes with small residuals,
+which were conservative). ``L`` and ``alpha`` are the only parameters; they were fitted
 by maximum likelihood of the north/east errors on the **tuning seeds only** (:func:`fit_model`;
 seeds, scenario and command in :data:`DEFAULT_MODEL`'s comment) and checked on unseen seeds.
 
