@@ -48,6 +48,18 @@ only has to tame moderate outliers (alone it is not enough: Huber bounds but doe
 pull of a gross outlier; on simulated runs with 10 % outliers of 30–80 m the mean error was ~25 %
 higher without the gate).
 
+Visual odometry. With an ``odometer`` (:class:`~fusion.localizer.Odometer`, as the Navigator's)
+frames are paired with the previous frame under the same ``config.vision.odometry`` policy
+(``gaps``: only frames without a fix that passed the gate; ``always``; ``off``: the odometer is
+ignored), with the same height correction from the fused fixes' solved heights
+(:meth:`FixedLagSmootherNavigator.odometry_height`) and the EKF's noise
+(:func:`~fusion.models.displacement_measurement`). The displacement becomes one factor on the
+keyframes its interval spans (:func:`~fusion.smoother_factors.displacement_error`: the process
+factors' dead-reckoning terms piece by piece, so it constrains their wind, bias and scale), gated
+at ``filter.odometry_gate_sigma`` against the estimate at the interval's middle, in the robust
+kernel, with one ``vision_odometry`` diagnostics record each. :attr:`last_motion` and
+:attr:`last_odometry` are the Navigator's (replay records ``/vision/odometry`` from them).
+
 Output. The solution at the newest sample time is the newest keyframe's estimate with its 6×6
 **marginal covariance** (``marginalCovariance``; ``gtsam.Marginals`` for the batch backend),
 dead-reckoned over the inputs since (at most one keyframe interval) as the EKF predicts
@@ -82,13 +94,17 @@ from fusion.ekf import ProcessNoise, initial_covariance
 from fusion.errors import FbnavError, InputError, OutOfOrderError
 from fusion.gating import diagnostics_record, gate_test_ratio, inverse_if_pd, passes_gate
 from fusion.geodesy import LocalTangentPlane
+from fusion.height_offset import HeightOffset
 from fusion.history import AirEvent, HeldInputs
-from fusion.localizer import Localizer, LocalizerPrior
+from fusion.localizer import Localizer, LocalizerPrior, Odometer
 from fusion.models import (
     SOURCE_GPS,
     SOURCE_GPS_VELOCITY,
+    SOURCE_ODOMETRY,
     SOURCE_VISION,
+    DisplacementMeasurement,
     correlated_inflation,
+    displacement_measurement,
     gps_horizontal_sigma_m,
     gps_position_measurement,
     gps_velocity_measurement,
@@ -105,6 +121,8 @@ from fusion.smoother_factors import (
     absolute_fix_factor,
     air_velocity_ne,
     bridge_covariance,
+    displacement_factor,
+    displacement_pieces,
     extrapolate,
     ground_velocity_error,
     ground_velocity_factor,
@@ -118,6 +136,7 @@ from fusion.types import (
     AttitudeSample,
     CameraFrame,
     FloatArray,
+    FrameMotion,
     GpsSample,
     NavMode,
     NavSolution,
@@ -159,7 +178,8 @@ class _Keyframe:
 
 @dataclass(frozen=True, slots=True, eq=False)
 class _Measurement:
-    """A gated measurement waiting for its interval's keyframes (``air_velocity`` for velocity)."""
+    """A gated measurement waiting for its interval's keyframes (``air_velocity`` for velocity;
+    ``displacement`` and its start time ``t0_s`` for visual odometry, ``t_s`` its end)."""
 
     t_s: float
     source: str
@@ -167,13 +187,22 @@ class _Measurement:
     R: FloatArray
     ahrs_yaw_rad: float | None = None
     air_velocity: FloatArray | None = None
+    displacement: DisplacementMeasurement | None = None
+    t0_s: float | None = None
+
+    @property
+    def t_first_s(self) -> float:
+        """The oldest time the measurement's factor touches."""
+        return self.t_s if self.t0_s is None else self.t0_s
 
 
 class FixedLagSmootherNavigator:
     """Sample-by-sample navigation with a GTSAM fixed-lag smoother (see the module docstring).
 
-    Arguments mirror :class:`~fusion.navigator.Navigator`; ``backend`` is ``"incremental"`` or
-    ``"batch"``; ``gate=False`` adds every measurement (only the robust kernel limits outliers);
+    Arguments mirror :class:`~fusion.navigator.Navigator` (``odometer``: visual odometry as there,
+    with the same ``config.vision.odometry`` policy; ignored when that is ``"off"``); ``backend``
+    is ``"incremental"`` or ``"batch"``; ``gate=False`` adds every measurement (only the robust
+    kernel limits outliers);
     ``record_graph=True`` also keeps every factor and initial value ever added (for tests: see
     :meth:`full_graph`; memory then grows with the run).
     """
@@ -185,6 +214,7 @@ class FixedLagSmootherNavigator:
         ground_elevation_amsl_m: float,
         localizer: Localizer | None = None,
         *,
+        odometer: Odometer | None = None,
         keyframe_interval_s: float = KEYFRAME_INTERVAL_S,
         backend: str = "incremental",
         gate: bool = True,
@@ -195,6 +225,8 @@ class FixedLagSmootherNavigator:
             raise InputError(f"smoother: ground elevation {ground_elevation_amsl_m} m not finite")
         if localizer is not None and not isinstance(localizer, Localizer):
             raise InputError(f"smoother: {type(localizer).__name__} is not a Localizer")
+        if odometer is not None and not isinstance(odometer, Odometer):
+            raise InputError(f"smoother: {type(odometer).__name__} is not an Odometer")
         if backend not in BACKENDS:
             raise InputError(f"smoother: backend {backend!r} is not one of {', '.join(BACKENDS)}")
         lag = config.smoother.lag_s
@@ -203,6 +235,13 @@ class FixedLagSmootherNavigator:
         self.config = config
         self.ltp = ltp
         self.localizer = localizer
+        self.odometer = odometer if config.vision.odometry != "off" else None
+        self.last_motion: FrameMotion | None = None
+        self.last_odometry: tuple[float, float] | None = None
+        """As :attr:`fusion.navigator.Navigator.last_odometry`: ``(height_agl_m, height_sigma_m)``
+        the odometer was given for the last frame it paired (``None`` when it did not pair it);
+        :attr:`last_motion` is its result."""
+        self._height_offset = HeightOffset()
         self.ground_elevation_amsl_m = float(ground_elevation_amsl_m)
         self.keyframe_interval_s = float(keyframe_interval_s)
         self.backend = backend
@@ -219,6 +258,7 @@ class FixedLagSmootherNavigator:
         self._last_valid_gps_s = -math.inf
         self._last_gps_velocity_s = -math.inf
         self._last_vision_yaw_s = -math.inf
+        self._last_odometry_s = -math.inf
         self._last_fused = {SOURCE_GPS: -math.inf, SOURCE_VISION: -math.inf}
         self._last_update: UpdateDiagnostics | None = None
         self._diagnostics: deque[UpdateDiagnostics] = deque(maxlen=DIAGNOSTICS_QUEUE)
@@ -443,20 +483,30 @@ class FixedLagSmootherNavigator:
 
     def _push_frame(self, frame: CameraFrame) -> None:
         self._check_order("frame", frame.t_s)
-        if not self.initialised or self.localizer is None:
+        if not self.initialised:
             self._last_t["frame"] = frame.t_s
+            if self.odometer is not None:
+                self.odometer.reset()
             return
-        result = self.localizer.locate(frame, self.search_prior(frame.t_s))
+        fused = self._locate(frame) if self.localizer is not None else False
         self._last_t["frame"] = frame.t_s
+        self.last_odometry = self.last_motion = None
+        if self.odometer is not None:
+            self._odometry(frame, measure=not fused or self.config.vision.odometry == "always")
+
+    def _locate(self, frame: CameraFrame) -> bool:
+        """Locate the frame and add its fix; whether the fix passed the gate."""
+        assert self.localizer is not None
+        result = self.localizer.locate(frame, self.search_prior(frame.t_s))
         self.last_localizer_result = result
         if isinstance(result, NoFix):
-            return
+            return False
         if not isinstance(result, VisionFix) or result.t_s != frame.t_s:
             raise InputError(
                 f"localiser {self.localizer.name}: answer for frame t={frame.t_s} s is not a "
                 "VisionFix/NoFix at the frame's capture time"
             )
-        self._add_vision(result)
+        return self._add_vision(result).fused
 
     def _add_vision(self, fix: VisionFix) -> UpdateDiagnostics:
         att = self._inputs.attitude_at(fix.t_s)
@@ -471,7 +521,60 @@ class FixedLagSmootherNavigator:
         yaw = att.yaw_rad if fix.yaw_rad is not None else None
         diag = self._measure(_Measurement(fix.t_s, SOURCE_VISION, model.z, model.R, yaw))
         self._incorporate(fix.t_s)
+        if diag.fused and fix.height_agl_m is not None:
+            baro = self._baro_height_at(fix.t_s)
+            if baro is not None:
+                self._height_offset.add(baro, fix.height_agl_m)
         return diag
+
+    # -- visual odometry -------------------------------------------------------------------------
+    def _baro_height_at(self, t_s: float) -> float | None:
+        air = self._inputs.held_at(t_s).air
+        if air is None:
+            return None
+        return air.sample.alt_amsl_m - self.ground_elevation_amsl_m
+
+    def odometry_height(self, t_s: float) -> tuple[float, float] | None:
+        """As :meth:`fusion.navigator.Navigator.odometry_height`: the baro height at ``t_s``
+        corrected by the fused vision fixes' solved heights, and its 1-sigma (m); ``None``
+        before air data."""
+        baro = self._baro_height_at(t_s)
+        if baro is None:
+            return None
+        return self._height_offset.corrected(baro, self.config.sensors.height_sigma_m)
+
+    def _odometry(self, frame: CameraFrame, measure: bool) -> None:
+        """Pair the frame with the previous one and add the displacement between their capture
+        times (``measure=False``: only keep the frame for the next pair). As the Navigator's."""
+        assert self.odometer is not None
+        att = self._inputs.attitude_at(frame.t_s)
+        height = self.odometry_height(frame.t_s)
+        if att is None or height is None or not height[0] > 0.0:
+            self.odometer.reset()
+            return
+        if not measure:
+            self.odometer.remember(frame, att, height[0])
+            return
+        motion = self.odometer.measure(frame, att, height[0])
+        self.last_motion, self.last_odometry = motion, height
+        if motion is None or motion.t0_s < self._times[0]:
+            return  # (as the EKF: a pair older than the window is not measured)
+        held = self._inputs.held_at(motion.t_s)
+        if held.u is None or self._inputs.held_at(motion.t0_s).u is None:
+            return
+        air = self._inputs.increment(motion.t0_s, motion.t_s).air_ne_m
+        inflation = correlated_inflation(motion.t_s - self._last_odometry_s, self._tau_s)
+        self._last_odometry_s = motion.t_s
+        input_cov = inflation * input_velocity_covariance(held.u, self.config.sensors)
+        f = self.config.filter
+        gate = min(f.odometry_gate_sigma, f.gate_sigma) if f.odometry_gate_sigma > 0.0 else 0.0
+        model = displacement_measurement(motion, (float(air[0]), float(air[1]), 0), input_cov,
+                                         math.radians(self.config.sensors.yaw_sigma_deg),
+                                         height[0], height[1], gate)
+        diag = self._measure(_Measurement(motion.t_s, SOURCE_ODOMETRY, model.z, model.R,
+                                          displacement=model, t0_s=motion.t0_s))
+        if diag.fused:  # (a rejected one leaves nothing to add)
+            self._incorporate(motion.t_s)
 
     def _incorporate(self, t_s: float) -> None:
         """Bring the measurements just queued at ``t_s`` into the smoother (module docstring)."""
@@ -483,17 +586,24 @@ class FixedLagSmootherNavigator:
     # -- gating and diagnostics ------------------------------------------------------------------
     def _measure(self, m: _Measurement) -> UpdateDiagnostics:
         """Compare ``m`` with the prediction at its time; queue it unless the gate rejects it."""
-        est, _ = self._predict(m.t_s)
-        if m.air_velocity is not None:
+        gate_sigma = self.config.filter.gate_sigma
+        if m.displacement is not None:  # at the interval's middle (its wind, bias and scale)
+            assert m.t0_s is not None
+            est, _ = self._predict(0.5 * (m.t0_s + m.t_s))
+            h, H = m.displacement.h(est.x, None), m.displacement.jacobian(est.x, None)
+            gate_sigma = m.displacement.gate_sigma or gate_sigma
+        elif m.air_velocity is not None:
+            est, _ = self._predict(m.t_s)
             h, (H,) = ground_velocity_error(est.x, m.air_velocity, np.zeros(2))
         else:
+            est, _ = self._predict(m.t_s)
             z0 = np.zeros(m.z.shape[0])  # h − 0 = h (the yaw component comes wrapped)
             h, (H,) = absolute_fix_error(est.x, None, 0.0, z0, m.ahrs_yaw_rad)
         y = np.subtract(m.z, h)
         if y.shape[0] == 3:
             y[2] = wrap_pi(y[2])
         S = H @ est.covariance @ H.T + m.R
-        ratio = gate_test_ratio(y, inverse_if_pd(S), self.config.filter.gate_sigma)
+        ratio = gate_test_ratio(y, inverse_if_pd(S), gate_sigma)
         rejected = self.gate and not passes_gate(ratio)
         diag = diagnostics_record(m.t_s, m.source, m.z, m.R, y, S, ratio, rejected, not rejected)
         if not rejected:
@@ -542,6 +652,11 @@ class FixedLagSmootherNavigator:
         self._update(graph, values, {k1: t_s}, t_s)
 
     def _measurement_factor(self, m: _Measurement) -> gtsam.NonlinearFactor:
+        if m.displacement is not None:
+            assert m.t0_s is not None
+            j0, pieces = displacement_pieces(self._times, m.t0_s, m.t_s, self._inputs)
+            keys = [keyframe_key(kf.index) for kf in self._keyframes[j0:j0 + len(pieces)]]
+            return displacement_factor(keys, pieces, m.z, m.R, self.kernel)
         k = bisect.bisect_right(self._times, m.t_s) - 1
         kf = self._keyframes[k]
         k0 = keyframe_key(kf.index)
@@ -565,7 +680,7 @@ class FixedLagSmootherNavigator:
         for m in self._pending:
             if m.t_s > self._times[-1]:
                 keep.append(m)
-            elif self._times[bisect.bisect_right(self._times, m.t_s) - 1] < cutoff:
+            elif (k := bisect.bisect_right(self._times, m.t_first_s) - 1) < 0 or self._times[k] < cutoff:
                 self.dropped_measurements += 1  # its keyframe leaves the window in this update
             else:
                 graph.add(self._measurement_factor(m))

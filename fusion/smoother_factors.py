@@ -44,10 +44,33 @@ GPS ground velocity (:func:`ground_velocity_error`) on ``x_k``: ``e = s R(−b) 
 measured air velocity ``a = TAS cos θ [cos ψ, sin ψ]`` held at ``t``; ``∂e/∂w = I``,
 ``∂e/∂b = s R'(−b) a``, ``∂e/∂s = R(−b) a``.
 
-Robust noise (:func:`noise_model`): fix and velocity factors use ``gtsam.noiseModel.Robust`` with a
-Huber or Cauchy M-estimator on the whitened residual **norm** (gtsam reweights by the norm of the
-whole whitened vector). Its threshold is ``k = sqrt(χ²_m(0.95))`` for an m-dimensional factor
-(:data:`ROBUST_THRESHOLD`), so 95 % of fixes that match their declared covariance get full weight.
+Visual-odometry displacement (:func:`displacement_error`) between two frame times
+``t0 < t1``: the camera's displacement ``z`` along the axes of the AHRS yaw at ``t0``
+(:class:`fusion.types.FrameMotion`), i.e. the true displacement rotated by ``+b(t0)``. The
+process factors model the motion over each keyframe interval with that interval's starting
+keyframe's wind, bias and scale, so ``[t0, t1)`` is cut at the keyframe times into pieces
+``P_j = [t0, t1) ∩ [t_j, t_j+1)`` (one to three: frames are 0.2 s apart, keyframes ≤ 0.45 s),
+each with its measured air displacement ``A_j`` (:meth:`InputLog.increment`) and duration
+``T_j``, and predicted with exactly the process model's terms, seen along the AHRS axes at ``t0``
+(keyframe ``j0``, the one holding ``t0``; ``R(θ)`` the rotation by ``+θ``)::
+
+    e = Σ_j [ s_j R(b_j0 − b_j) A_j + R(b_j0) w_j T_j ] − z
+
+    ∂e/∂w_j = T_j R(b_j0)           ∂e/∂s_j = R(b_j0 − b_j) A_j
+    ∂e/∂b_j = −s_j R'(b_j0 − b_j) A_j   (j ≠ j0)
+    ∂e/∂b_j0 = Σ_{j ≠ j0} s_j R'(b_j0 − b_j) A_j + R'(b_j0) Σ_j w_j T_j
+
+With one piece this is the EKF's model (:class:`fusion.models.DisplacementMeasurement`,
+``s A + R(b) w T``). It involves no position: it measures the wind, scale and bias over the
+interval, and the process factors carry that to the positions. Its noise is the EKF's ``R``
+(:func:`fusion.models.displacement_measurement`: the odometer's covariance, the airspeed and
+yaw input noise over the interval, the start yaw, the height's scale error) in the robust kernel.
+
+Robust noise (:func:`noise_model`): fix, velocity and displacement factors use
+``gtsam.noiseModel.Robust`` with a Huber or Cauchy M-estimator on the whitened residual **norm**
+(gtsam reweights by the norm of the whole whitened vector). Its threshold is
+``k = sqrt(χ²_m(0.95))`` for an m-dimensional factor (:data:`ROBUST_THRESHOLD`), so 95 % of fixes
+that match their declared covariance get full weight.
 
 Every error function is pure numpy, returns ``(e, [H_key, ...])`` in key order and is tested against
 finite differences; the ``*_factor`` constructors wrap them in ``gtsam.CustomFactor``.
@@ -101,6 +124,18 @@ def rot_minus_derivative(b_rad: float) -> FloatArray:
     """``dR(−b)/db`` (2×2)."""
     c, s = math.cos(b_rad), math.sin(b_rad)
     return np.array([[-s, c], [-c, -s]])
+
+
+def rot(theta_rad: float) -> FloatArray:
+    """``R(θ)`` (2×2): the rotation of an N/E vector by ``+θ`` (``R(θ) = R(−θ)⁻¹``)."""
+    c, s = math.cos(theta_rad), math.sin(theta_rad)
+    return np.array([[c, -s], [s, c]])
+
+
+def rot_derivative(theta_rad: float) -> FloatArray:
+    """``dR(θ)/dθ`` (2×2)."""
+    c, s = math.cos(theta_rad), math.sin(theta_rad)
+    return np.array([[-s, -c], [c, -s]])
 
 
 # --------------------------------------------------------------------------------------------------
@@ -343,6 +378,64 @@ def ground_velocity_error(
     return e, [H]
 
 
+@dataclass(frozen=True, slots=True, eq=False)
+class DisplacementPiece:
+    """The part of a displacement's interval inside one keyframe interval: its measured air
+    displacement ``air_ne_m`` (2,, m, along the uncorrected AHRS yaw) and ``duration_s``."""
+
+    air_ne_m: FloatArray
+    duration_s: float
+
+
+def displacement_pieces(
+    keyframe_times: Sequence[float], t0_s: float, t1_s: float, inputs: InputLog
+) -> tuple[int, list[DisplacementPiece]]:
+    """Cut ``[t0_s, t1_s)`` at the keyframe times (module docstring): the position of the
+    keyframe holding ``t0_s`` in ``keyframe_times`` (ascending) and one piece per keyframe from
+    it on whose interval overlaps (``t0_s`` must not precede the first keyframe)."""
+    if not (keyframe_times and keyframe_times[0] <= t0_s < t1_s):
+        raise InputError(f"displacement from {t0_s} s to {t1_s} s: outside the keyframes "
+                         f"(from {keyframe_times[0] if keyframe_times else math.nan} s)")
+    j0 = bisect.bisect_right(keyframe_times, t0_s) - 1
+    pieces = []
+    n = len(keyframe_times)
+    for j in range(j0, n):
+        start = max(t0_s, keyframe_times[j])
+        if start >= t1_s:
+            break
+        end = min(t1_s, keyframe_times[j + 1]) if j + 1 < n else t1_s
+        inc = inputs.increment(start, end)
+        pieces.append(DisplacementPiece(inc.air_ne_m, inc.duration_s))
+    return j0, pieces
+
+
+def displacement_error(
+    xs: Sequence[FloatArray], pieces: Sequence[DisplacementPiece], z: FloatArray
+) -> tuple[FloatArray, list[FloatArray]]:
+    """Displacement residual ``h − z`` (2,) over keyframes ``xs`` (one per piece, the first
+    holding ``t0``) and ``[∂e/∂x_j]`` (2×6 each); see the module docstring."""
+    if len(xs) != len(pieces) or not pieces:
+        raise InputError(f"displacement factor: {len(xs)} keyframes for {len(pieces)} pieces")
+    b0 = float(xs[0][4])
+    R0, dR0 = rot(b0), rot_derivative(b0)
+    e = -np.asarray(z, dtype=float)
+    wind_t = np.zeros(2)
+    Hs = [np.zeros((2, 6)) for _ in xs]
+    for x, piece, H in zip(xs, pieces, Hs, strict=True):
+        T, A, s, theta = piece.duration_s, piece.air_ne_m, float(x[5]), b0 - float(x[4])
+        RA = rot(theta) @ A
+        w = np.asarray(x[2:4], dtype=float)
+        e = e + s * RA + T * (R0 @ w)
+        wind_t = wind_t + T * w
+        H[:, 2:4] = T * R0
+        H[:, 5] = RA
+        dA = s * (rot_derivative(theta) @ A)  # ∂/∂θ of s R(θ) A; θ = b0 − b_j (cancels for j0)
+        Hs[0][:, 4] += dA
+        H[:, 4] -= dA
+    Hs[0][:, 4] += dR0 @ wind_t
+    return e, Hs
+
+
 # --------------------------------------------------------------------------------------------------
 # gtsam wrappers
 # --------------------------------------------------------------------------------------------------
@@ -439,6 +532,22 @@ def ground_velocity_factor(
         return ground_velocity_error(v.atVector(key), a, z)
 
     return _custom(noise_model(cov, kernel), (key,), fn)
+
+
+def displacement_factor(
+    keys: Sequence[int], pieces: Sequence[DisplacementPiece], z: FloatArray, cov: FloatArray,
+    kernel: str,
+) -> gtsam.CustomFactor:
+    """Visual-odometry displacement factor on the keyframes ``keys`` (one per piece, see
+    :func:`displacement_error`) with the robust kernel ``kernel``."""
+    z = np.array(z, dtype=float)
+    pieces = tuple(pieces)
+    keys = tuple(keys)
+
+    def fn(v: gtsam.Values) -> tuple[FloatArray, list[FloatArray]]:
+        return displacement_error([v.atVector(k) for k in keys], pieces, z)
+
+    return _custom(noise_model(cov, kernel), keys, fn)
 
 
 def prior_factor(key: int, mean: FloatArray, cov: FloatArray) -> gtsam.PriorFactorVector:

@@ -15,7 +15,9 @@ messages (:meth:`logs.replay_run.ReplayRun.record_frame`).
 
 Navigator: the EKF :class:`~fusion.navigator.Navigator`, or with ``config.smoother.enabled`` the
 GTSAM :class:`~fusion.smoother.FixedLagSmootherNavigator` (same step surface; its prediction is
-the search prior). The dead-reckoning twin is always the EKF without vision.
+the search prior). Either gets the same visual odometer (:func:`vision.odometry.make_odometer`,
+``config.vision.odometry``) in closed loop, and its paired frames are recorded on
+``/vision/odometry``. The dead-reckoning twin is always the EKF without vision.
 
 Time: every sample is on the autopilot's boot time (s). All samples are merged **by time** (never
 by index) into one stream ordered by *arrival*: a telemetry sample arrives at its own time, a
@@ -307,21 +309,21 @@ def replay(inputs: ReplayInputs, config: FbnavConfig, out: str | Path, *,
         loc = RecordingLocalizer(localizer or make_localizer(config, geo_map, camera))
     open_loop = config.replay.mode == "open-loop"
     nav: Navigator | FixedLagSmootherNavigator
+    odometer = None
+    if config.vision.odometry != "off" and loc is not None and not open_loop:
+        assert camera is not None
+        odometer = make_odometer(config, camera)
     if config.smoother.enabled:
         from fusion.smoother import FixedLagSmootherNavigator
 
-        nav = FixedLagSmootherNavigator(config, ltp, ground_m, None if open_loop else loc)
+        nav = FixedLagSmootherNavigator(config, ltp, ground_m, None if open_loop else loc,
+                                        odometer=odometer)
         notes.append(f"navigator: GTSAM fixed-lag smoother (lag {config.smoother.lag_s:g} s)")
     else:
-        odometer = None
-        if config.vision.odometry != "off" and loc is not None and not open_loop:
-            assert camera is not None
-            odometer = make_odometer(config, camera)
-            notes.append(f"visual odometry: frame-to-frame displacements fused "
-                         f"(vision.odometry = {config.vision.odometry})")
         nav = Navigator(config, ltp, None if open_loop else loc, ground_m, odometer=odometer)
-    if config.vision.odometry != "off" and config.smoother.enabled:
-        notes.append("visual odometry: not used by the smoother (EKF navigator only)")
+    if odometer is not None:
+        notes.append(f"visual odometry: frame-to-frame displacements fused "
+                     f"(vision.odometry = {config.vision.odometry})")
     dr = Navigator(config, ltp, None, ground_m) if (loc is not None and not open_loop) else None
     log_prior = LogPrior(ltp, config, ground_m) if (open_loop and loc is not None) else None
 
