@@ -245,7 +245,7 @@ class Navigator:
     ``ltp`` is the map's local tangent plane (GPS lat/lon are converted into it and solutions out
     of it); ``ground_elevation_amsl_m`` turns the baro altitude into the camera height above the
     (flat) ground for the localiser's prior. ``odometer`` adds visual odometry (module doc;
-    ``None``: off, whatever ``config.vision.odometry`` says). ``shadow`` runs the GPS-free second estimate;
+    ``None`` or ``config.vision.odometry == "off"``: none). ``shadow`` runs the GPS-free second estimate;
     ``fuse_gps_velocity`` fuses GPS ground velocity when samples carry it;
     ``fuse_at_capture_time=False`` fuses fixes as if taken on arrival (for comparison only);
     ``history_s`` bounds the state history (default: 2 × the replay latency + 1 s, at least 3 s).
@@ -277,7 +277,7 @@ class Navigator:
         self.config = config
         self.ltp = ltp
         self.localizer = localizer
-        self.odometer = odometer
+        self.odometer = odometer if config.vision.odometry != "off" else None
         self.last_motion: FrameMotion | None = None
         self.last_odometry: tuple[float, float] | None = None
         """``(height_agl_m, height_sigma_m)`` the odometer was given for the last frame it paired

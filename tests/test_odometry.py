@@ -309,6 +309,20 @@ def test_gaps_mode_measures_only_frames_without_a_fused_fix(mode: str) -> None:
         assert len(odo.remembered) == len(flight.frames) - 50
 
 
+def test_odometry_off_in_the_config_ignores_a_given_odometer() -> None:
+    # GIVEN an odometer handed to a navigator whose config says vision.odometry = "off"
+    flight = racetrack(3, 60.0, frame_hz=5.0)
+    odo = FakeOdometer(flight.truth, seed=4)
+    nav = make_nav(None, override(FbnavConfig(), "vision.odometry", "off"), odometer=odo)
+    # WHEN it runs with GPS lost after 5 s
+    run = fly(nav, flight, gps_until_s=GPS_FREE_AFTER_S)
+    # THEN the odometer is never called or fed, nothing is fused, and it dead-reckons
+    assert nav.odometer is None and not odo.calls and not odo.remembered
+    assert not any(d.source == "vision_odometry" for d in nav.diagnostics())
+    plain = fly(make_nav(None), flight, gps_until_s=GPS_FREE_AFTER_S)
+    np.testing.assert_array_equal(run.x, plain.x)
+
+
 def test_an_odometry_outlier_is_rejected_by_its_3_sigma_gate_and_logged() -> None:
     # GIVEN odometry with a 2 m error on one pair (call 400, t = 80 s), no fixes after 5 s
     flight = racetrack(3, 100.0, frame_hz=5.0)
