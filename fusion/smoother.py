@@ -40,10 +40,15 @@ around that time by interpolation. A measurement reaches the estimate at once: o
 window is added to its interval by an immediate update, one newer than the newest keyframe by at
 least ``MIN_GAP_S`` (20 ms) creates a keyframe at its own time; only one within 20 ms after the
 newest keyframe waits for the next keyframe (at most one interval). Fix and velocity factors use
-the robust kernel ``config.smoother.robust_kernel`` (Huber by default). Before it is added, each
-measurement is compared with the current prediction at its time and emits the same
+the robust kernel ``config.smoother.robust_kernel`` (Huber by default). A vision fix's covariance
+is treated as the Navigator treats it: scaled by ``coth(Δt / 2τ_v)`` for correlated fix errors
+(``filter.vision_fix_correlation_s``, Δt the interval to the previous fix; 0: not scaled) and by
+the adaptive scale (:class:`~fusion.adaptive.FixNoiseScale` on the gate's innovations,
+``filter.adaptive_fix_noise``); docs/fusion.md explains why both hold for a smoother. Before it
+is added, each measurement is compared with the current prediction at its time and emits the same
 :class:`~fusion.types.UpdateDiagnostics` record as the EKF; with ``gate=True`` (default) one beyond
-``config.filter.gate_sigma`` is rejected (not added), like the EKF's gate; the robust kernel then
+``config.filter.gate_sigma`` (a retry fix: ``filter.retry_gate_sigma``, the record's ratio
+relative to it) is rejected (not added), like the EKF's gate; the robust kernel then
 only has to tame moderate outliers (alone it is not enough: Huber bounds but does not remove the
 pull of a gross outlier; on simulated runs with 10 % outliers of 30–80 m the mean error was ~25 %
 higher without the gate).
@@ -89,6 +94,7 @@ from typing import Any
 import gtsam
 import numpy as np
 
+from fusion.adaptive import FixNoiseScale
 from fusion.config import FbnavConfig
 from fusion.ekf import ProcessNoise, initial_covariance
 from fusion.errors import FbnavError, InputError, OutOfOrderError
@@ -189,6 +195,7 @@ class _Measurement:
     air_velocity: FloatArray | None = None
     displacement: DisplacementMeasurement | None = None
     t0_s: float | None = None
+    gate_sigma: float = 0.0  # a vision fix's own gate (a retry's; 0: filter.gate_sigma)
 
     @property
     def t_first_s(self) -> float:
@@ -258,7 +265,12 @@ class FixedLagSmootherNavigator:
         self._last_valid_gps_s = -math.inf
         self._last_gps_velocity_s = -math.inf
         self._last_vision_yaw_s = -math.inf
+        self._last_vision_fix_s = -math.inf
         self._last_odometry_s = -math.inf
+        f = config.filter
+        self._fix_scale = FixNoiseScale(f.adaptive_fix_window, f.adaptive_fix_max_scale,
+                                        min(10, f.adaptive_fix_window)) \
+            if f.adaptive_fix_noise else None
         self._last_fused = {SOURCE_GPS: -math.inf, SOURCE_VISION: -math.inf}
         self._last_update: UpdateDiagnostics | None = None
         self._diagnostics: deque[UpdateDiagnostics] = deque(maxlen=DIAGNOSTICS_QUEUE)
@@ -517,9 +529,20 @@ class FixedLagSmootherNavigator:
             inflation = correlated_inflation(fix.t_s - self._last_vision_yaw_s, self._tau_s)
             yaw_var = inflation * math.radians(self.config.sensors.yaw_sigma_deg) ** 2
             self._last_vision_yaw_s = fix.t_s
-        model = vision_fix_measurement(fix, att.yaw_rad, yaw_var)
+        f = self.config.filter
+        fix_inflation = 1.0  # correlated fix errors: coth(dt / 2 tau_v), dt to the previous fix
+        if (tau_fix := f.vision_fix_correlation_s) > 0.0:
+            fix_inflation = correlated_inflation(fix.t_s - self._last_vision_fix_s, tau_fix)
+            self._last_vision_fix_s = fix.t_s
+        scale = 1.0 if self._fix_scale is None else self._fix_scale.scale
+        model = vision_fix_measurement(fix, att.yaw_rad, yaw_var, fix_inflation * scale)
+        gate = 0.0
+        if f.retry_gate_sigma > 0.0 and fix.quality.attempt not in ("", "first"):
+            gate = min(f.retry_gate_sigma, f.gate_sigma)
         yaw = att.yaw_rad if fix.yaw_rad is not None else None
-        diag = self._measure(_Measurement(fix.t_s, SOURCE_VISION, model.z, model.R, yaw))
+        diag = self._measure(_Measurement(fix.t_s, SOURCE_VISION, model.z, model.R, yaw, gate_sigma=gate))
+        if self._fix_scale is not None:
+            self._fix_scale.add(diag, scale)
         self._incorporate(fix.t_s)
         if diag.fused and fix.height_agl_m is not None:
             baro = self._baro_height_at(fix.t_s)
@@ -597,6 +620,7 @@ class FixedLagSmootherNavigator:
             h, (H,) = ground_velocity_error(est.x, m.air_velocity, np.zeros(2))
         else:
             est, _ = self._predict(m.t_s)
+            gate_sigma = m.gate_sigma or gate_sigma
             z0 = np.zeros(m.z.shape[0])  # h − 0 = h (the yaw component comes wrapped)
             h, (H,) = absolute_fix_error(est.x, None, 0.0, z0, m.ahrs_yaw_rad)
         y = np.subtract(m.z, h)
