@@ -419,6 +419,8 @@ class Navigator:
             raise OutOfOrderError(
                 f"{stream} sample at t={t_s} s is older than the newest {stream} sample ({last} s)"
             )
+        if stream == "frame" and t_s == last:  # one capture time, one frame (its fix and pair)
+            raise OutOfOrderError(f"frame at t={t_s} s repeats the previous frame's capture time")
         if self._main is not None and t_s < self._main.timeline.oldest_s:
             raise OutOfOrderError(
                 f"{stream} sample at t={t_s} s is older than the state history "

@@ -438,6 +438,8 @@ class FixedLagSmootherNavigator:
             raise OutOfOrderError(
                 f"{stream} sample at t={t_s} s is older than the newest {stream} sample ({last} s)"
             )
+        if stream == "frame" and t_s == last:  # one capture time, one frame (its fix and pair)
+            raise OutOfOrderError(f"frame at t={t_s} s repeats the previous frame's capture time")
         if self.initialised:
             self._check_window(stream, t_s)
 

@@ -448,6 +448,27 @@ def test_out_of_order_samples_are_refused_and_leave_the_state_untouched() -> Non
     assert sol is not None
 
 
+def test_a_frame_repeating_the_previous_capture_time_is_refused_and_changes_nothing() -> None:
+    # GIVEN a navigator with the default config (correlated fixes: an interval must be > 0) that
+    # fused a fix with yaw at t
+    flight = racetrack(seed=10, duration_s=10.0)
+    loc = FakeLocalizer(flight.truth, sigma_m=2.0, yaw_sigma_rad=0.02)
+    nav = Navigator(FbnavConfig(), LTP, loc, GROUND_M)
+    for s in flight.inputs[:60]:
+        nav.push(s)
+    nav.push(flight.gps[4])
+    t = nav.filter_state.t_s
+    nav.push(CameraFrame(t, IMAGE, 1))
+    assert any(d.source == "vision" and d.fused for d in nav.diagnostics())  # (drains them)
+    before = nav.filter_state
+    # WHEN the same capture time comes again THEN a clear one-line error, and nothing changed
+    with pytest.raises(OutOfOrderError, match="repeats the previous frame's capture time"):
+        nav.push(CameraFrame(t, IMAGE, 2))
+    after = nav.filter_state
+    assert np.array_equal(before.x, after.x) and np.array_equal(before.covariance, after.covariance)
+    assert nav.diagnostics() == ()
+
+
 def test_nan_and_inf_samples_are_refused_by_the_types_and_unknown_samples_by_the_navigator() -> None:
     flight = racetrack(seed=11, duration_s=5.0)
     nav = _started_nav(flight)

@@ -454,6 +454,13 @@ def test_bad_samples_are_refused_and_leave_the_state_untouched() -> None:
         nav.add_fix(VisionFix(0.5, 0.0, 0.0, np.eye(2)))
     after = nav.filter_state
     assert np.array_equal(mid.x, after.x) and np.array_equal(mid.covariance, after.covariance)
+    t = flight.inputs[-1].t_s
+    nav.add_fix(VisionFix(t, 0.0, 0.0, np.eye(2) * 4.0))
+    mid = nav.filter_state
+    with pytest.raises(OutOfOrderError, match="repeats the previous frame's capture time"):
+        nav.add_fix(VisionFix(t, 0.0, 0.0, np.eye(2) * 4.0))
+    after = nav.filter_state
+    assert np.array_equal(mid.x, after.x) and np.array_equal(mid.covariance, after.covariance)
     assert before.t_s < mid.t_s
 
 
