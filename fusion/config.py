@@ -84,6 +84,7 @@ class VisionConfig:
     consistency: bool = _f(True, "robust matcher: inflate each fix covariance for correlated feature errors (vision/localize/consistency.py, fitted on tuning seeds only; docs/experiments.md); false: the raw solve covariance")
     residual_scale: bool = _f(True, "robust matcher, with vision.consistency: scale each fix covariance by its inliers' reprojection RMS, (rms / 2.74 px) ** 1.02 within [0.25, 10] (fitted on tuning seeds; vision/localize/consistency.py): fixes with large residuals are the overconfident ones")
     odometry: str = _f("gaps", "closed loop: frame-to-frame visual odometry (the camera's displacement between consecutive frames, tracked on the ground texture; vision/odometry.py) fused as a wind measurement so stretches without map fixes drift less — gaps: only on frames that gave no fused fix (costs time only there), always: every frame, off (docs/fusion.md)", choices=("off", "gaps", "always"))
+    odometry_oblique: bool = _f(False, "visual odometry: scale its attitude-error term by (slant range / height)^2 along the optical axis over level flight's, never below 1 (in a bank the camera looks further, where a roll/pitch error moves the ground more; vision/odometry.py, docs/fusion.md)")
     slope_check: bool = _f(False, "without a DEM, test accepted fixes for a slope the flat ground model cannot explain and warn once (TerrainSlopeWarning; costs a re-solve per fix; docs/terrain.md)")
 
 

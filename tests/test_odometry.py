@@ -29,7 +29,7 @@ from fusion.types import AirDataSample, AttitudeSample, CameraFrame, FrameMotion
 from tests.test_navigator import FakeLocalizer, Truth, fly, make_nav, racetrack
 from vision.camera import CameraModel
 from vision.maps.procedural import procedural_map
-from vision.odometry import FrameOdometer
+from vision.odometry import FrameOdometer, OdometryParams
 from vision.simcam import CameraSource, SimulatedCamera
 
 CHI2_2_99 = stats.chi2.ppf(0.99, 2)
@@ -105,6 +105,47 @@ def test_odometer_displacements_match_the_truth_within_their_covariance(straight
     assert np.mean(np.array(nees) < CHI2_2_99) >= 0.9, nees
     # and the errors are centimetres on a 4 m step (not the 4 m itself: a sign or axis slip)
     assert float(np.median(np.linalg.norm(errors, axis=1))) < 0.3
+
+
+def _pairs(odo: FrameOdometer, frames: list[CameraFrame], ahrs: list[AttitudeSample],
+           height_m: float) -> list[FrameMotion | None]:
+    return [odo.measure(f, a, height_m) for f, a in zip(frames, ahrs, strict=True)][1:]
+
+
+def test_the_oblique_attitude_gain_grows_the_covariance_in_a_bank_only(straight_pass: Pass) -> None:
+    # GIVEN the near-level straight pass and three frames of the same ground in a 40 deg bank
+    cam = CameraModel.default()
+    geo_map = procedural_map(seed=2, size_m=(600.0, 600.0), gsd_m=0.5, with_gap=True)
+    sim = SimulatedCamera(cam, CameraSource.build(geo_map, "hard", seed=4), supersample=1)
+    rng = np.random.default_rng(5)
+    banked, att = [], []
+    for k in range(3):
+        t, p = 0.2 * k, np.array([-150.0, -120.0]) + np.array([16.0, 12.0]) * 0.2 * k
+        R = nav_R_body_from_euler(math.radians(40.0), 0.04, 0.6)
+        banked.append(CameraFrame(t, sim.render(R, (p[0], p[1]), 60.0, rng)[0], frame_index=k))
+        att.append(AttitudeSample(t, math.radians(40.0), 0.04, 0.6))
+    plain, oblique = FrameOdometer(cam), FrameOdometer(cam, OdometryParams(oblique_attitude_gain=True))
+    # WHEN both odometers measure the same pairs
+    level = list(zip(_pairs(plain, straight_pass.frames, straight_pass.ahrs, 60.0),
+                     _pairs(oblique, straight_pass.frames, straight_pass.ahrs, 60.0), strict=True))
+    bank = list(zip(_pairs(plain, banked, att, 60.0), _pairs(oblique, banked, att, 60.0), strict=True))
+    # THEN the displacements are the same and the covariance never smaller ...
+    def ratios(pairs: list) -> list[float]:
+        out = []
+        for a, b in pairs:
+            assert (a is None) == (b is None)
+            if a is None or b is None:
+                continue
+            assert (a.d_north_m, a.d_east_m) == (b.d_north_m, b.d_east_m)
+            assert np.all(np.linalg.eigvalsh(b.covariance - a.covariance) >= -1e-12)
+            out.append(float(np.trace(b.covariance) / np.trace(a.covariance)))
+        return out
+    flat, steep = ratios(level), ratios(bank)
+    # ... little changed in level flight (2.3 deg nose-up makes the axis 47.3 deg off nadir, not
+    # 45: sigma x1.09, the attitude term's variance x1.18, the term that dominates here) ...
+    assert len(flat) >= 9 and max(flat) < 1.3, flat
+    # ... and clearly larger in the bank, where the camera looks far to the side (x1.7 in sigma)
+    assert steep and min(steep) > 1.5, steep
 
 
 def test_odometer_refuses_bad_pairs_without_raising(straight_pass: Pass) -> None:

@@ -88,6 +88,11 @@ class OdometryParams:
     """A displacement faster than this over the interval is refused as implausible."""
     attitude_sigma_rad: float = math.radians(0.7)
     """The previous frame's roll/pitch error (the ground stretch it causes enters the covariance)."""
+    oblique_attitude_gain: bool = False
+    """Scale the attitude term by ``(ρ / h)²`` along the optical axis over its value in level
+    flight, ``cos²θ_level / cos²θ`` with ``θ`` the axis' off-nadir angle (a roll/pitch error moves
+    a ground point by about ``δ ρ² / h``), never below 1: ×1.7 in a 40° bank, ×4 in 60° with the
+    45° camera (docs/fusion.md, *steep banks*)."""
     half_resolution: bool = True
     """Track on the image halved once (``cv2.pyrDown``): ~3x cheaper; the pixel thresholds above
     are in that image's pixels. The filter's input-noise terms dominate the measurement's
@@ -152,6 +157,7 @@ class FrameOdometer:
         K = np.array(camera.K, dtype=float)
         self._K = half_resolution_K(K) if self.params.half_resolution else K
         self._K_inv = np.linalg.inv(self._K)
+        self._level_axis_down = float((body_R_cam(self.camera) @ np.array([0.0, 0.0, 1.0]))[2])
 
     def reset(self) -> None:
         """Forget the previous frame (the next call starts a new pair)."""
@@ -281,7 +287,12 @@ class FrameOdometer:
         if float(np.hypot(d[0], d[1])) > p.max_speed_mps * dt:
             return self._fail(f"implausible displacement {np.hypot(d[0], d[1]):.1f} m in "
                               f"{dt:.3f} s")
-        stretch = (ATTITUDE_ERROR_GAIN * float(np.hypot(d[0], d[1])) * p.attitude_sigma_rad) ** 2
+        gain = ATTITUDE_ERROR_GAIN
+        if p.oblique_attitude_gain:  # (rho / h)^2 along the optical axis over level flight's
+            down = float((prev.nav_R_body @ body_R_cam(self.camera) @ np.array([0.0, 0.0, 1.0]))[2])
+            if down > 1e-3 and self._level_axis_down > 1e-3:
+                gain *= max((self._level_axis_down / down) ** 2, 1.0)
+        stretch = (gain * float(np.hypot(d[0], d[1])) * p.attitude_sigma_rad) ** 2
         cov = cov_c[:2, :2] + stretch * np.eye(2)
         cov = 0.5 * (cov + cov.T)
         try:
@@ -300,7 +311,8 @@ def make_odometer(config: FbnavConfig, camera: CameraModel) -> FrameOdometer | N
     if config.vision.odometry == "off":
         return None
     return FrameOdometer(camera, OdometryParams(
-        attitude_sigma_rad=math.radians(config.sensors.attitude_sigma_deg)))
+        attitude_sigma_rad=math.radians(config.sensors.attitude_sigma_deg),
+        oblique_attitude_gain=config.vision.odometry_oblique))
 
 
 def _centre(rvec: FloatArray, tvec: FloatArray) -> FloatArray:
