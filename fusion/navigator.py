@@ -73,7 +73,6 @@ from dataclasses import dataclass, replace
 
 import numpy as np
 
-from fusion.adaptive import FixNoiseScale
 from fusion.config import FbnavConfig
 from fusion.ekf import (
     IX_BIAS,
@@ -93,12 +92,10 @@ from fusion.models import (
     SOURCE_VISION,
     MeasurementModel,
     correlated_inflation,
-    displacement_measurement,
     gps_horizontal_sigma_m,
     gps_position_measurement,
     gps_velocity_measurement,
     input_velocity_covariance,
-    vision_fix_measurement,
 )
 from fusion.rotations import wrap_pi
 from fusion.types import (
@@ -116,6 +113,7 @@ from fusion.types import (
     VisionFix,
     horizontal_sigma_m,
 )
+from fusion.vision_noise import VisionNoise
 
 DIAGNOSTICS_QUEUE = 100000
 """Undrained diagnostics records kept (oldest dropped first)."""
@@ -298,13 +296,7 @@ class Navigator:
         self._gps_ok = False
         self._last_valid_gps_s = -math.inf
         self._last_gps_velocity_s = -math.inf
-        self._last_vision_yaw_s = -math.inf
-        self._last_vision_fix_s = -math.inf
-        self._last_odometry_s = -math.inf
-        f = config.filter
-        self._fix_scale = FixNoiseScale(f.adaptive_fix_window, f.adaptive_fix_max_scale,
-                                        min(10, f.adaptive_fix_window)) \
-            if f.adaptive_fix_noise else None
+        self._vision_noise = VisionNoise(config)
         self._main: _Track | None = None
         self._shadow: _Track | None = None
         self._diagnostics: deque[UpdateDiagnostics] = deque(maxlen=DIAGNOSTICS_QUEUE)
@@ -501,26 +493,11 @@ class Navigator:
             t_fuse = max(frame.t_s, self._main.timeline.t_s)
         att = self._main.timeline.attitude_at(t_fuse)
         assert att is not None
-        yaw_var = 0.0
-        if result.yaw_rad is not None:
-            inflation = correlated_inflation(t_fuse - self._last_vision_yaw_s, self._tau_s)
-            yaw_var = inflation * math.radians(self.config.sensors.yaw_sigma_deg) ** 2
-            self._last_vision_yaw_s = t_fuse
-        fix_inflation = 1.0
-        tau_fix = self.config.filter.vision_fix_correlation_s
-        if tau_fix > 0.0:
-            fix_inflation = correlated_inflation(t_fuse - self._last_vision_fix_s, tau_fix)
-            self._last_vision_fix_s = t_fuse
-        scale = 1.0 if self._fix_scale is None else self._fix_scale.scale
-        model = vision_fix_measurement(result, att.yaw_rad, yaw_var, fix_inflation * scale)
+        model, scale = self._vision_noise.fix(result, att.yaw_rad, t_fuse)
         if t_fuse != model.t_s:
             model = replace(model, t_s=t_fuse)
-        retry_gate = self.config.filter.retry_gate_sigma
-        if retry_gate > 0.0 and result.quality.attempt not in ("", "first"):
-            model = replace(model, gate_sigma=min(retry_gate, self.config.filter.gate_sigma))
         records = self._main.fuse(model)
-        if self._fix_scale is not None:
-            self._fix_scale.add(records[0], scale)
+        self._vision_noise.fused(records[0], scale)
         self._diagnostics.extend(records)
         if self._shadow is not None:
             self._shadow.fuse(model)
@@ -568,14 +545,7 @@ class Navigator:
         held = tl.held_at(motion.t_s)
         if air is None or held.u is None:
             return
-        inflation = correlated_inflation(motion.t_s - self._last_odometry_s, self._tau_s)
-        self._last_odometry_s = motion.t_s
-        input_cov = inflation * input_velocity_covariance(held.u, self.config.sensors)
-        f = self.config.filter
-        gate = min(f.odometry_gate_sigma, f.gate_sigma) if f.odometry_gate_sigma > 0.0 else 0.0
-        model = displacement_measurement(motion, air, input_cov,
-                                         math.radians(self.config.sensors.yaw_sigma_deg),
-                                         height[0], height[1], gate)
+        model = self._vision_noise.displacement(motion, air, held.u, height[0], height[1])
         self._diagnostics.extend(self._main.fuse(model))
         if self._shadow is not None:
             self._shadow.fuse(model)

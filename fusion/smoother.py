@@ -94,7 +94,6 @@ from typing import Any
 import gtsam
 import numpy as np
 
-from fusion.adaptive import FixNoiseScale
 from fusion.config import FbnavConfig
 from fusion.ekf import ProcessNoise, initial_covariance
 from fusion.errors import FbnavError, InputError, OutOfOrderError
@@ -110,12 +109,10 @@ from fusion.models import (
     SOURCE_VISION,
     DisplacementMeasurement,
     correlated_inflation,
-    displacement_measurement,
     gps_horizontal_sigma_m,
     gps_position_measurement,
     gps_velocity_measurement,
     input_velocity_covariance,
-    vision_fix_measurement,
 )
 from fusion.navigator import FilterState
 from fusion.rotations import wrap_pi
@@ -152,6 +149,7 @@ from fusion.types import (
     VisionFix,
     horizontal_sigma_m,
 )
+from fusion.vision_noise import VisionNoise
 
 KEYFRAME_INTERVAL_S = 0.25
 """Default largest keyframe spacing (s): at least 32 keyframes over the default 8 s lag."""
@@ -264,13 +262,7 @@ class FixedLagSmootherNavigator:
         self._gps_ok = False
         self._last_valid_gps_s = -math.inf
         self._last_gps_velocity_s = -math.inf
-        self._last_vision_yaw_s = -math.inf
-        self._last_vision_fix_s = -math.inf
-        self._last_odometry_s = -math.inf
-        f = config.filter
-        self._fix_scale = FixNoiseScale(f.adaptive_fix_window, f.adaptive_fix_max_scale,
-                                        min(10, f.adaptive_fix_window)) \
-            if f.adaptive_fix_noise else None
+        self._vision_noise = VisionNoise(config)
         self._last_fused = {SOURCE_GPS: -math.inf, SOURCE_VISION: -math.inf}
         self._last_update: UpdateDiagnostics | None = None
         self._diagnostics: deque[UpdateDiagnostics] = deque(maxlen=DIAGNOSTICS_QUEUE)
@@ -526,25 +518,11 @@ class FixedLagSmootherNavigator:
         att = self._inputs.attitude_at(fix.t_s)
         if att is None:
             raise InputError(f"vision fix at t={fix.t_s} s: no attitude sample at or before it")
-        yaw_var = 0.0
-        if fix.yaw_rad is not None:
-            inflation = correlated_inflation(fix.t_s - self._last_vision_yaw_s, self._tau_s)
-            yaw_var = inflation * math.radians(self.config.sensors.yaw_sigma_deg) ** 2
-            self._last_vision_yaw_s = fix.t_s
-        f = self.config.filter
-        fix_inflation = 1.0  # correlated fix errors: coth(dt / 2 tau_v), dt to the previous fix
-        if (tau_fix := f.vision_fix_correlation_s) > 0.0:
-            fix_inflation = correlated_inflation(fix.t_s - self._last_vision_fix_s, tau_fix)
-            self._last_vision_fix_s = fix.t_s
-        scale = 1.0 if self._fix_scale is None else self._fix_scale.scale
-        model = vision_fix_measurement(fix, att.yaw_rad, yaw_var, fix_inflation * scale)
-        gate = 0.0
-        if f.retry_gate_sigma > 0.0 and fix.quality.attempt not in ("", "first"):
-            gate = min(f.retry_gate_sigma, f.gate_sigma)
+        model, scale = self._vision_noise.fix(fix, att.yaw_rad, fix.t_s)
         yaw = att.yaw_rad if fix.yaw_rad is not None else None
-        diag = self._measure(_Measurement(fix.t_s, SOURCE_VISION, model.z, model.R, yaw, gate_sigma=gate))
-        if self._fix_scale is not None:
-            self._fix_scale.add(diag, scale)
+        diag = self._measure(_Measurement(fix.t_s, SOURCE_VISION, model.z, model.R, yaw,
+                                          gate_sigma=model.gate_sigma))
+        self._vision_noise.fused(diag, scale)
         self._incorporate(fix.t_s)
         if diag.fused and fix.height_agl_m is not None:
             baro = self._baro_height_at(fix.t_s)
@@ -588,14 +566,8 @@ class FixedLagSmootherNavigator:
         if held.u is None or self._inputs.held_at(motion.t0_s).u is None:
             return
         air = self._inputs.increment(motion.t0_s, motion.t_s).air_ne_m
-        inflation = correlated_inflation(motion.t_s - self._last_odometry_s, self._tau_s)
-        self._last_odometry_s = motion.t_s
-        input_cov = inflation * input_velocity_covariance(held.u, self.config.sensors)
-        f = self.config.filter
-        gate = min(f.odometry_gate_sigma, f.gate_sigma) if f.odometry_gate_sigma > 0.0 else 0.0
-        model = displacement_measurement(motion, (float(air[0]), float(air[1]), 0), input_cov,
-                                         math.radians(self.config.sensors.yaw_sigma_deg),
-                                         height[0], height[1], gate)
+        model = self._vision_noise.displacement(motion, (float(air[0]), float(air[1]), 0), held.u,
+                                                height[0], height[1])
         diag = self._measure(_Measurement(motion.t_s, SOURCE_ODOMETRY, model.z, model.R,
                                           displacement=model, t0_s=motion.t0_s))
         if diag.fused:  # (a rejected one leaves nothing to add)

@@ -64,6 +64,8 @@ class _PreChangeSmoother(FixedLagSmootherNavigator):
     """The smoother's vision path before fixes were inflated, scaled and retry-gated: every fix
     in with its own covariance and ``filter.gate_sigma``."""
 
+    _last_vision_yaw_s = -math.inf
+
     def _add_vision(self, fix: VisionFix) -> UpdateDiagnostics:
         att = self._inputs.attitude_at(fix.t_s)
         assert att is not None
