@@ -303,12 +303,13 @@ def vision_fix_measurement(
 
     ``ahrs_yaw_rad`` is the (uncorrected) AHRS yaw at the fix's capture time ``fix.t_s``;
     ``ahrs_yaw_var_rad2`` its error variance (already inflated for correlation), added to the
-    yaw variance of ``R`` because ``h`` is computed from it. ``fix_inflation`` (≥ 1) scales the
+    yaw variance of ``R`` because ``h`` is computed from it. ``fix_inflation`` (> 0) scales the
     fix's own covariance first: :func:`correlated_inflation` of the interval to the previous fix
-    when fix errors are modelled as correlated (``filter.vision_fix_correlation_s``).
+    when fix errors are modelled as correlated (``filter.vision_fix_correlation_s``) times the
+    adaptive scale (below 1 only with ``filter.adaptive_fix_min_scale`` < 1).
     """
-    if not (math.isfinite(fix_inflation) and fix_inflation >= 1.0):
-        raise InputError(f"vision fix at t={fix.t_s}: covariance inflation {fix_inflation} must be >= 1")
+    if not (math.isfinite(fix_inflation) and fix_inflation > 0.0):
+        raise InputError(f"vision fix at t={fix.t_s}: covariance factor {fix_inflation} must be > 0")
     cov = fix.covariance if fix_inflation == 1.0 else fix.covariance * fix_inflation
     if fix.yaw_rad is None:
         return position_measurement(fix.t_s, SOURCE_VISION, _frozen_pair(fix.north_m, fix.east_m),

@@ -49,14 +49,16 @@ class VisionNoise:
         self._last_fix_s = -math.inf
         self._last_odometry_s = -math.inf
         self._scale = FixNoiseScale(f.adaptive_fix_window, f.adaptive_fix_max_scale,
-                                    min(10, f.adaptive_fix_window)) \
+                                    min(10, f.adaptive_fix_window), f.adaptive_fix_min_scale) \
             if f.adaptive_fix_noise else None
 
     def fix(self, fix: VisionFix, ahrs_yaw_rad: float, t_s: float
             ) -> tuple[PositionMeasurement | PoseMeasurement, float]:
         """The measurement of ``fix`` fused at ``t_s`` (its capture time) with the AHRS yaw there,
-        and the adaptive scale it carries (give it back to :meth:`fused` with the update's record).
-        The model's ``t_s`` is ``fix.t_s``; set it to ``t_s`` if they differ."""
+        and the factor its own covariance was multiplied by (the correlated-fix inflation times
+        the adaptive scale; give it back to :meth:`fused` with the update's record, so that the
+        adaptive scale compares the innovations with the fix's own covariance). The model's
+        ``t_s`` is ``fix.t_s``; set it to ``t_s`` if they differ."""
         f, sensors = self.config.filter, self.config.sensors
         yaw_var = 0.0
         if fix.yaw_rad is not None:
@@ -71,10 +73,11 @@ class VisionNoise:
         model = vision_fix_measurement(fix, ahrs_yaw_rad, yaw_var, fix_inflation * scale)
         if f.retry_gate_sigma > 0.0 and fix.quality.attempt not in ("", "first"):
             model = replace(model, gate_sigma=min(f.retry_gate_sigma, f.gate_sigma))
-        return model, scale
+        return model, fix_inflation * scale
 
     def fused(self, record: UpdateDiagnostics, scale: float) -> None:
-        """The update record of a fix :meth:`fix` built with ``scale`` (feeds the adaptive scale)."""
+        """The update record of a fix :meth:`fix` built with the factor ``scale`` it returned
+        (feeds the adaptive scale)."""
         if self._scale is not None:
             self._scale.add(record, scale)
 

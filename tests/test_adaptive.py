@@ -14,7 +14,7 @@ import numpy as np
 import pytest
 
 from fusion.adaptive import FixNoiseScale
-from fusion.config import override
+from fusion.config import FbnavConfig, override
 from fusion.errors import InputError
 from fusion.localizer import LocalizerPrior
 from fusion.types import CameraFrame, NoFix, UpdateDiagnostics, VisionFix
@@ -93,3 +93,40 @@ def test_navigator_inflates_an_overconfident_localiser_and_leaves_an_honest_one(
     assert 1.0 < nees["honest"] < 3.0, nees
     assert nees["overconfident"] > 6.0, nees  # fixes 9x overconfident in variance
     assert 1.0 < nees["overconfident+adaptive"] < 3.5, nees
+
+
+def test_a_min_scale_below_1_lets_the_scale_shrink_conservative_fixes_down_to_it() -> None:
+    est = FixNoiseScale(window=20, min_fixes=5, min_scale=0.25)
+    for _ in range(10):  # nu^2 - HPH^T = 0.5 R0 on both axes
+        est.add(_record((1.0, 1.0), 0.5, 1.0), 1.0)
+    assert est.scale == pytest.approx(0.5)
+    for _ in range(20):  # innovations far below their prediction: down to the floor, not below
+        est.add(_record((0.0, 0.0), 0.5, 0.5), 0.5)
+    assert est.scale == 0.25
+    assert FixNoiseScale(window=20, min_fixes=5).scale == 1.0  # default: inflate only
+    for bad in (0.0, -0.5, 1.5, math.nan):
+        with pytest.raises(InputError, match="min scale"):
+            FixNoiseScale(min_scale=bad)
+
+
+def test_the_adaptive_scale_compares_innovations_with_the_fix_covariance_not_its_correlation_inflation(
+        ) -> None:
+    """Fixes 2x overconfident in variance, 5 Hz, fix correlation time 0.4 s (inflation
+    coth(0.25) = 4.08): the scale must find 2, not 2 / 4.08 (clipped to 1)."""
+    from fusion.models import correlated_inflation
+    from fusion.vision_noise import VisionNoise
+
+    cfg = override(override(FbnavConfig(), "filter.vision_fix_correlation_s", 0.4),
+                   "filter.adaptive_fix_noise", True)
+    noise = VisionNoise(cfg)
+    R_fix, hph = 0.5, 0.2
+    coth = correlated_inflation(0.2, 0.4)
+    factor = 1.0
+    for i in range(40):
+        fix = VisionFix(10.0 + 0.2 * i, 0.0, 0.0, np.diag([R_fix, R_fix, 1e-4]), 0.0)
+        model, factor = noise.fix(fix, 0.0, fix.t_s)
+        r_used = float(model.R[0, 0])
+        nu = math.sqrt(2.0 * R_fix + hph)  # the innovation a 2x-overconfident fix gives
+        noise.fused(UpdateDiagnostics(fix.t_s, "vision", (0.0, 0.0), (r_used, r_used), (nu, nu),
+                                      (hph + r_used, hph + r_used), 0.1, False, True), factor)
+    assert factor == pytest.approx(coth * 2.0, rel=1e-9)

@@ -73,8 +73,10 @@ def test_inflation_scales_the_whole_fix_covariance_and_refuses_values_below_one(
     expected = 3.0 * R
     expected[2, 2] += 1e-5
     assert np.allclose(m.R, expected, rtol=1e-15)
-    with pytest.raises(InputError, match="inflation 0.5 must be >= 1"):
-        vision_fix_measurement(fix, 0.25, 0.0, 0.5)
+    assert np.allclose(vision_fix_measurement(fix, 0.25, 0.0, 0.5).R[:2, :2], 0.5 * R[:2, :2])
+    for bad in (0.0, -1.0, math.nan, math.inf):
+        with pytest.raises(InputError, match="covariance factor .* must be > 0"):
+            vision_fix_measurement(fix, 0.25, 0.0, bad)
 
 
 def test_navigator_applies_the_configured_fix_correlation_to_consecutive_fixes() -> None:
