@@ -277,7 +277,10 @@ class FixQuality:
 
     ``attempt`` names the registration attempt that found a fix (the robust matcher: ``first``
     or ``retry (...)``, vision/localize/robust.py; retries are less reliable); empty where it
-    does not apply (no fix, or a matcher without retries)."""
+    does not apply (no fix, or a matcher without retries). ``residual_correlation`` is the share
+    of the inliers' residual variance shared by inliers close on the ground (about 0: independent
+    keypoint errors, towards 1: errors moving together under appearance change;
+    :func:`vision.localize.consistency.residual_correlation`); NaN where not measured."""
 
     inliers: int = 0
     matches: int = 0
@@ -287,6 +290,7 @@ class FixQuality:
     time_ms: float = float("nan")
     matcher: str = ""
     attempt: str = ""
+    residual_correlation: float = float("nan")
 
 
 @dataclass(frozen=True, slots=True, eq=False)

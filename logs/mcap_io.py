@@ -443,7 +443,7 @@ _SOLUTION = dict(t_s=_N, lat_deg=_N, lon_deg=_N, north_m=_N, east_m=_N, covarian
                  heading_bias_deg=_N, mode=_S, alt_amsl_m=_NN, vel_n_mps=_N, vel_e_mps=_N,
                  last_update_source="string|null")
 _QUALITY = dict(inliers=_I, matches=_I, inlier_ratio=_N, reprojection_rms_px=_NN,
-                valid_overlap=_N, matcher=_S, attempt=_S)
+                valid_overlap=_N, matcher=_S, attempt=_S, residual_correlation=_NN)
 _PRIOR = dict(prior_north_m=_NN, prior_east_m=_NN, prior_eph_m=_NN, prior_yaw_rad=_NN,
               relocalise="boolean|null")
 JSON_SCHEMAS: dict[str, dict[str, Any]] = {

@@ -228,7 +228,8 @@ class ReplayRun:
     def _quality(q: Any) -> dict[str, Any]:
         return {"inliers": q.inliers, "matches": q.matches, "inlier_ratio": q.inlier_ratio,
                 "reprojection_rms_px": q.reprojection_rms_px, "valid_overlap": q.valid_overlap,
-                "matcher": q.matcher, "attempt": q.attempt}
+                "matcher": q.matcher, "attempt": q.attempt,
+                "residual_correlation": q.residual_correlation}
 
     def _no_fix(self, nf: NoFix, index: int, arrival_s: float, prior: LocalizerPrior | None,
                 reason: str | None = None) -> None:

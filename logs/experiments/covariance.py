@@ -54,7 +54,13 @@ from logs.experiments._common import (
 )
 from logs.sim.scenario import ScenarioSpec
 from logs.sim.simulate import camera_source, plan_simulation
-from vision.localize.consistency import ConsistencyModel, FitSample, effective_fraction
+from vision.localize.consistency import (
+    DEFAULT_MODEL,
+    ConsistencyModel,
+    FitSample,
+    effective_fraction,
+    residual_correlation,
+)
 
 LEVELS = (0.50, 0.95, 0.99)
 
@@ -81,6 +87,7 @@ class CovRecord:
     inliers: int = 0
     matches: int = 0
     rms_px: float = math.nan
+    residual_correlation: float = math.nan
     variance_factor: float = math.nan
     gsd_m: float = math.nan
     range_m: float = math.nan
@@ -164,7 +171,11 @@ def _locate_one(loc: Any, c: FrameCase, seed: int, scale: float, sigma_m: float,
         g = reg.ground_ne_m[inl]
         rng_m = np.hypot(g[:, 0] - sol.north_m, g[:, 1] - sol.east_m)
         full = sol.covariance_full
+        used = np.asarray(sol.used, dtype=bool)
+        corr = residual_correlation(g[used], np.asarray(sol.residuals_px)[used],
+                                    DEFAULT_MODEL.correlation_m)
         extra = dict(variance_factor=sol.variance_factor, gsd_m=reg.gsd_m,
+                     residual_correlation=corr,
                      range_m=float(np.median(rng_m)) if len(rng_m) else math.nan,
                      cov_full=tuple(float(v) for v in full.ravel()),
                      pixel_cov=tuple(float(v) for v in sol.covariance.ravel()),
@@ -240,7 +251,7 @@ def corrected_covs(records: Sequence[CovRecord], model: ConsistencyModel) -> lis
             s = r.fit_sample()
             out.append(model.covariance(s.covariance_full, s.ground_ne_m, s.attitude_sigmas,
                                         s.pixel_covariance, s.fix_covariance)
-                       * model.residual_scale(r.rms_px))
+                       * model.residual_scale(r.rms_px, r.residual_correlation))
     return out
 
 
@@ -338,7 +349,7 @@ def add_parser(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None
 
 def run(args: argparse.Namespace) -> int:
     from logs.commands.config_cmd import load_config_file
-    from vision.localize.consistency import DEFAULT_MODEL, fit_model
+    from vision.localize.consistency import fit_model
 
     if args.every < 1:
         raise InputError(f"--every {args.every} must be >= 1")

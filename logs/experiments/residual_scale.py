@@ -58,13 +58,15 @@ CHI2_95_2DOF = -2.0 * math.log(0.05)
 
 @dataclass(frozen=True, slots=True)
 class RunFixes:
-    """One run's fixes: 2-D NEES without the residual scale, and their reprojection RMS (px)."""
+    """One run's fixes: 2-D NEES without the residual scale, their reprojection RMS (px) and
+    residual correlation (NaN where not measured or not recorded)."""
 
     scenario: str
     seed: int
     family: str
     nees_raw: FloatArray
     rms_px: FloatArray
+    correlation: FloatArray
 
     @property
     def tuning(self) -> bool:
@@ -84,24 +86,28 @@ class ResidualRecord:
     coverage_committed: float | None
     coverage_refit: float | None
     median_scale_committed: float | None
+    median_correlation: float | None
 
     def as_dict(self) -> dict[str, Any]:
         return dataclasses.asdict(self)
 
 
 def fixes_of_run(mcap_path: Path, truth_csv: Path, applied: ConsistencyModel | None
-                 ) -> tuple[FloatArray, FloatArray]:
-    """NEES (without the residual scale ``applied`` by the run, if any) and RMS of every fix."""
+                 ) -> tuple[FloatArray, FloatArray, FloatArray]:
+    """NEES (without the residual scale ``applied`` by the run, if any), RMS and residual
+    correlation of every fix."""
     truth = load_truth_csv(truth_csv)
     ltp = run_frame(mcap_path)
     rows = [m.decode() for m in ch.read_messages(mcap_path, [ch.VISION_FIX_INFO],
                                                  allow_truncated=True)]
     rows = [r for r in rows if r.get("reprojection_rms_px") is not None]
     if not rows:
-        return np.zeros(0), np.zeros(0)
+        return np.zeros(0), np.zeros(0), np.zeros(0)
     t = np.array([r["t_s"] for r in rows], dtype=float)
     ne = np.array([[r["north_m"], r["east_m"]] for r in rows], dtype=float)
     rms = np.array([r["reprojection_rms_px"] for r in rows], dtype=float)
+    corr = np.array([math.nan if r.get("residual_correlation") is None
+                     else r["residual_correlation"] for r in rows], dtype=float)
     true_ne, ok = truth_at(truth, ltp, t)
     nees = np.full(len(rows), np.nan)
     for i, r in enumerate(rows):
@@ -111,19 +117,20 @@ def fixes_of_run(mcap_path: Path, truth_csv: Path, applied: ConsistencyModel | N
         d = int(round(math.sqrt(c.size)))
         P = c.reshape(d, d)[:2, :2]
         if applied is not None:
-            P = P / applied.residual_scale(float(rms[i]))
+            P = P / applied.residual_scale(float(rms[i]), float(corr[i]))
         e = ne[i] - true_ne[i]
         nees[i] = float(e @ np.linalg.solve(P, e))
     keep = np.isfinite(nees)
-    return nees[keep], rms[keep]
+    return nees[keep], rms[keep], corr[keep]
 
 
-def coverage(nees: FloatArray, rms: FloatArray, model: ConsistencyModel | None) -> float | None:
+def coverage(nees: FloatArray, rms: FloatArray, correlation: FloatArray,
+             model: ConsistencyModel | None) -> float | None:
     """Fraction of fixes inside their 95 % ellipse under ``model``'s residual scale (None: raw)."""
     if nees.size == 0:
         return None
-    f = np.ones_like(nees) if model is None else np.array([model.residual_scale(float(r))
-                                                           for r in rms])
+    f = np.ones_like(nees) if model is None else np.array(
+        [model.residual_scale(float(r), float(c)) for r, c in zip(rms, correlation, strict=True)])
     return float(np.mean(nees / f <= CHI2_95_2DOF))
 
 
@@ -141,21 +148,24 @@ def collect(families: list[str], levels: list[str], seeds: list[int] | None, wor
                 folder = simulated_folder(work, name, seed)
                 mcap = run_path(work, folder, config)
                 replay_and_evaluate(folder, config, mcap, fresh=fresh)
-                nees, rms = fixes_of_run(mcap, folder / "truth.csv", applied)
-                out.append(RunFixes(name, seed, family, nees, rms))
+                nees, rms, corr = fixes_of_run(mcap, folder / "truth.csv", applied)
+                out.append(RunFixes(name, seed, family, nees, rms, corr))
     return out
 
 
 def records(runs: list[RunFixes], refit: ConsistencyModel | None) -> list[ResidualRecord]:
     out = []
     for r in runs:
-        scale = [DEFAULT_MODEL.residual_scale(float(x)) for x in r.rms_px]
+        scale = [DEFAULT_MODEL.residual_scale(float(x), float(c))
+                 for x, c in zip(r.rms_px, r.correlation, strict=True)]
+        args = (r.nees_raw, r.rms_px, r.correlation)
         out.append(ResidualRecord(
             r.scenario, r.seed, "tuning" if r.tuning else "unseen", int(r.nees_raw.size),
             float(np.median(r.rms_px)) if r.rms_px.size else None,
-            coverage(r.nees_raw, r.rms_px, None), coverage(r.nees_raw, r.rms_px, DEFAULT_MODEL),
-            coverage(r.nees_raw, r.rms_px, refit) if refit is not None else None,
-            float(np.median(scale)) if scale else None))
+            coverage(*args, None), coverage(*args, DEFAULT_MODEL),
+            coverage(*args, refit) if refit is not None else None,
+            float(np.median(scale)) if scale else None,
+            float(np.nanmedian(r.correlation)) if np.isfinite(r.correlation).any() else None))
     return out
 
 
@@ -164,19 +174,22 @@ def refit_on_tuning(runs: list[RunFixes]) -> ConsistencyModel | None:
     tune = [r for r in runs if r.tuning]
     if not tune:
         return None
-    ref, p = fit_residual_scale(np.concatenate([r.nees_raw for r in tune]),
-                                np.concatenate([r.rms_px for r in tune]))
-    return dataclasses.replace(DEFAULT_MODEL, rms_reference_px=ref, rms_exponent=p)
+    ref, p, g = fit_residual_scale(np.concatenate([r.nees_raw for r in tune]),
+                                   np.concatenate([r.rms_px for r in tune]),
+                                   correlation=np.concatenate([r.correlation for r in tune]))
+    return dataclasses.replace(DEFAULT_MODEL, rms_reference_px=ref, rms_exponent=p,
+                               correlation_gain=g)
 
 
 HEADER = ["scenario", "seed", "fixes", "median RMS (px)", "fixes' own 95 % coverage: no scale",
-          "committed scale", "refitted scale", "median committed scale"]
+          "committed scale", "refitted scale", "median committed scale",
+          "median residual correlation"]
 
 
 def table(recs: list[ResidualRecord]) -> str:
     rows = [[f"`{r.scenario}`", f"{r.seed} ({r.role})", str(r.fixes), fmt(r.median_rms_px),
              fmt(r.coverage_raw), fmt(r.coverage_committed), fmt(r.coverage_refit),
-             fmt(r.median_scale_committed)] for r in recs]
+             fmt(r.median_scale_committed), fmt(r.median_correlation)] for r in recs]
     return markdown_table(HEADER, rows)
 
 
@@ -194,9 +207,10 @@ def run(args: argparse.Namespace) -> int:
     recs = records(runs, refit)
     m = DEFAULT_MODEL
     print(f"\nSimulated (closed-loop fbnav replay). Committed residual scale: (rms / "
-          f"{m.rms_reference_px:g} px) ** {m.rms_exponent:g}" + (
+          f"{m.rms_reference_px:g} px) ** {m.rms_exponent:g} * exp({m.correlation_gain:g} c)" + (
               f"; refitted on the tuning seeds: (rms / {refit.rms_reference_px:.2f} px) ** "
-              f"{refit.rms_exponent:.2f}" if refit is not None else "; no tuning seed given") + "\n")
+              f"{refit.rms_exponent:.2f} * exp({refit.correlation_gain:.2f} c)"
+              if refit is not None else "; no tuning seed given") + "\n")
     print(table(recs))
     write_json(args.json, recs)
     return 0

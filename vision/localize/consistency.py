@@ -41,6 +41,16 @@ covariance is multiplied by ``(rms / rms_reference_px) ** rms_exponent`` (clippe
 on those tuning runs' fixes only; ``fbnav experiment residual-scale`` re-scores it on any runs
 and refits it on the tuning seeds as a check (docs/results.md).
 
+Residual correlation (session 8, a diagnostic). The correlated-feature correction assumes the
+errors of nearby inliers are correlated on every frame; on unchanged imagery they are not, and
+there the fixes are 3-5 times conservative. :func:`pair_statistics` measures, in the same sweep
+over close pairs as ``N_eff``, the share ``c`` of the residual variance that inliers within ``L``
+share; each corrected fix carries it (``FixQuality.residual_correlation``, recorded in
+``/vision/fix_info``). The model can scale by ``exp(correlation_gain * c)`` too, fitted with the
+RMS law by :func:`fit_residual_scale`; the gain is 0 (off) in :data:`DEFAULT_MODEL` because on
+the closed-loop tuning runs the joint refit made ``hard`` more overconfident without bringing
+``same`` into the band (docs/results.md, *Residual correlation*).
+
 Use: :class:`ConsistentLocalizer` wraps a :class:`~vision.localize.robust.RobustLocalizer` (it
 reads the registration the localiser keeps in ``last``); :meth:`ConsistencyModel.correct` does
 the same for one fix. Frames and units of ``docs/conventions.md`` (NED metres, radians).
@@ -50,7 +60,7 @@ from __future__ import annotations
 
 import math
 from collections.abc import Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from typing import Any
 
 import numpy as np
@@ -59,7 +69,7 @@ from numpy.typing import ArrayLike, NDArray
 from fusion.errors import InputError
 from fusion.localizer import Localizer, LocalizerPrior
 from fusion.types import CameraFrame, NoFix, VisionFix
-from vision.localize.kernels import gaussian_pair_sum
+from vision.localize.kernels import gaussian_pair_sum, residual_pair_sums
 
 FloatArray = NDArray[np.float64]
 
@@ -90,6 +100,66 @@ def effective_fraction(ground_ne_m: ArrayLike, correlation_m: float) -> float:
     return float(min(1.0, n / total))
 
 
+MIN_PAIR_WEIGHT = 1.0
+""":func:`residual_correlation` needs at least this much pair weight ``sum rho^2`` (about one pair
+of inliers closer than ``L``); with less it is not measured (NaN)."""
+
+
+def pair_statistics(ground_ne_m: ArrayLike, residuals_px: ArrayLike, used: ArrayLike | None,
+                    correlation_m: float) -> tuple[float, float]:
+    """``(N_eff / N, c)`` of one registration's inliers in one sweep over their close pairs:
+    :func:`effective_fraction` of all ``ground_ne_m`` (N, 2) m, and the residual correlation of
+    the ``used`` ones (default all) with residuals ``residuals_px`` (N, 2) px — the share of
+    the residual variance that nearby inliers share: the least-squares ``c`` of ``r_i . r_j ~ c
+    rho(d_ij) mean|r|^2`` over pairs ``i < j`` (``rho(d) = exp(-d^2 / (2 L^2))`` of their ground
+    distance, pairs within ``CUTOFF_SIGMAS * L``).
+
+    ``c`` is about 0 when the feature errors are independent (keypoint localisation on unchanged
+    imagery) and towards 1 when nearby keypoints move together (appearance change: the module
+    docstring's correlated errors, which the pose absorbs, so the RMS alone cannot show them);
+    it can be negative by chance. It is NaN when not measurable: L = 0, fewer than two used
+    points, pair weight ``sum rho^2`` below :data:`MIN_PAIR_WEIGHT`, or zero residuals.
+    """
+    g = np.asarray(ground_ne_m, dtype=float).reshape(-1, 2)
+    r = np.asarray(residuals_px, dtype=float).reshape(-1, 2)
+    n = len(g)
+    if len(r) != n:
+        raise InputError(f"consistency: {n} ground points for {len(r)} residuals")
+    u = np.ones(n, dtype=bool) if used is None else np.asarray(used, dtype=bool).reshape(-1)
+    if len(u) != n:
+        raise InputError(f"consistency: {n} ground points for {len(u)} used flags")
+    if not (math.isfinite(correlation_m) and correlation_m >= 0.0):
+        raise InputError(f"consistency: correlation length {correlation_m} m must be >= 0")
+    if not np.all(np.isfinite(g)):
+        raise InputError("consistency: ground points contain NaN or inf")
+    u = u & np.all(np.isfinite(r), axis=1)
+    ru = np.where(u[:, None], r, 0.0)
+    m2 = float(np.sum(ru * ru)) / max(int(u.sum()), 1)
+    if n <= 1 or correlation_m == 0.0:
+        return 1.0, math.nan
+    order = np.argsort(g[:, 0], kind="stable")
+    s_rho, s_rr, s_rho2 = residual_pair_sums(
+        np.ascontiguousarray(g[order, 0]), np.ascontiguousarray(g[order, 1]),
+        np.ascontiguousarray(ru[order, 0]), np.ascontiguousarray(ru[order, 1]),
+        np.ascontiguousarray(u[order]), float(correlation_m), CUTOFF_SIGMAS * float(correlation_m))
+    fraction = float(min(1.0, n / (n + 2.0 * s_rho)))
+    if int(u.sum()) < 2 or not m2 > 0.0 or not s_rho2 >= MIN_PAIR_WEIGHT:
+        return fraction, math.nan
+    return fraction, float(s_rr / s_rho2 / m2)
+
+
+def residual_correlation(ground_ne_m: ArrayLike, residuals_px: ArrayLike,
+                         correlation_m: float) -> float:
+    """The residual correlation ``c`` of inliers at ``ground_ne_m`` (N, 2) m with residuals
+    ``residuals_px`` (N, 2) px (:func:`pair_statistics`; NaN where not measurable)."""
+    return pair_statistics(ground_ne_m, residuals_px, None, correlation_m)[1]
+
+
+def clipped_correlation(correlation: float) -> float:
+    """The residual correlation the scale uses: clipped to [0, 1]; NaN (not measured) -> 1."""
+    return 1.0 if not math.isfinite(correlation) else min(max(float(correlation), 0.0), 1.0)
+
+
 RESIDUAL_SCALE_LIMITS = (0.25, 10.0)
 """The residual scale (:meth:`ConsistencyModel.residual_scale`) is clipped to this range: outside
 the fitted data's RMS range an extrapolated power law is not evidence."""
@@ -107,6 +177,7 @@ class ConsistencyModel:
     alpha: float = 1.0
     rms_reference_px: float = 0.0
     rms_exponent: float = 1.0
+    correlation_gain: float = 0.0
 
     def __post_init__(self) -> None:
         if not (math.isfinite(self.correlation_m) and self.correlation_m >= 0.0):
@@ -119,15 +190,24 @@ class ConsistencyModel:
         if not (math.isfinite(self.rms_exponent) and 0.0 <= self.rms_exponent <= 4.0):
             raise InputError(f"consistency model: rms_exponent {self.rms_exponent} must be in "
                              "[0, 4]")
+        if not (math.isfinite(self.correlation_gain) and 0.0 <= self.correlation_gain <= 10.0):
+            raise InputError(f"consistency model: correlation_gain {self.correlation_gain} must "
+                             "be in [0, 10]")
 
-    def residual_scale(self, rms_px: float) -> float:
-        """The covariance factor for a fix whose inliers' reprojection RMS is ``rms_px`` (px):
-        ``(rms / rms_reference_px) ** rms_exponent`` clipped to :data:`RESIDUAL_SCALE_LIMITS`;
-        1 when the scale is off or the RMS is not a positive finite number."""
+    def residual_scale(self, rms_px: float, correlation: float = math.nan) -> float:
+        """The covariance factor for a fix whose inliers' reprojection RMS is ``rms_px`` (px) and
+        residual correlation ``correlation`` (:func:`residual_correlation`):
+        ``(rms / rms_reference_px) ** rms_exponent * exp(correlation_gain * c)``, ``c`` the
+        correlation clipped to [0, 1] (NaN, not measured: 1, the correlated case), the product
+        clipped to :data:`RESIDUAL_SCALE_LIMITS`; 1 when the scale is off or the RMS is not a
+        positive finite number."""
         if self.rms_reference_px == 0.0 or not (math.isfinite(rms_px) and rms_px > 0.0):
             return 1.0
         lo, hi = RESIDUAL_SCALE_LIMITS
-        return float(min(max((rms_px / self.rms_reference_px) ** self.rms_exponent, lo), hi))
+        f = (rms_px / self.rms_reference_px) ** self.rms_exponent
+        if self.correlation_gain > 0.0:
+            f *= math.exp(self.correlation_gain * clipped_correlation(correlation))
+        return float(min(max(f, lo), hi))
 
     def covariance(self, covariance_full: ArrayLike, ground_ne_m: ArrayLike,
                    attitude_sigmas: tuple[float, float, float] | None,
@@ -139,9 +219,15 @@ class ConsistencyModel:
         roll rad, pitch rad, height m) or 3×3 inverse information; for a 3×3 solve pass the
         fix's (inflated) ``fix_covariance`` and ``pixel_covariance`` = the solve's own 3×3.
         """
-        k = inflation(self.alpha, effective_fraction(ground_ne_m, self.correlation_m))
-        return scaled_covariance(k, covariance_full, attitude_sigmas, pixel_covariance,
-                                 fix_covariance)
+        return self._covariance(effective_fraction(ground_ne_m, self.correlation_m),
+                                covariance_full, attitude_sigmas, pixel_covariance, fix_covariance)
+
+    def _covariance(self, fraction: float, covariance_full: ArrayLike,
+                    attitude_sigmas: tuple[float, float, float] | None,
+                    pixel_covariance: ArrayLike | None, fix_covariance: ArrayLike | None
+                    ) -> FloatArray:
+        return scaled_covariance(inflation(self.alpha, fraction), covariance_full, attitude_sigmas,
+                                 pixel_covariance, fix_covariance)
 
     def correct(self, fix: VisionFix, registration: Any, prior: LocalizerPrior) -> VisionFix:
         """``fix`` with the corrected covariance, from the localiser's ``registration``
@@ -150,16 +236,22 @@ class ConsistencyModel:
             return fix
         sol = registration.solution
         ground = registration.ground_ne_m[registration.inliers]
+        residuals = getattr(sol, "residuals_px", None)
+        if residuals is not None and len(residuals) == len(ground):
+            fraction, c = pair_statistics(ground, residuals, getattr(sol, "used", None),
+                                          self.correlation_m)
+        else:  # a registration without per-inlier residuals: the correlation is not measured
+            fraction, c = effective_fraction(ground, self.correlation_m), math.nan
         sig = (prior.sigma_roll_rad, prior.sigma_pitch_rad, prior.sigma_height_m)
         if sol.attitude_solved:
-            cov = self.covariance(sol.covariance_full, ground, sig)
+            cov = self._covariance(fraction, sol.covariance_full, sig, None, None)
         else:
-            cov = self.covariance(sol.covariance_full, ground, None, sol.covariance,
-                                  fix.covariance / getattr(registration, "covariance_scale", 1.0))
+            cov = self._covariance(fraction, sol.covariance_full, None, sol.covariance,
+                                   fix.covariance / getattr(registration, "covariance_scale", 1.0))
         cov = cov * getattr(registration, "covariance_scale", 1.0)  # a retry's (robust.py)
-        cov = cov * self.residual_scale(float(getattr(sol, "rms_px", math.nan)))
-        return VisionFix(fix.t_s, fix.north_m, fix.east_m, cov, fix.yaw_rad, fix.quality,
-                         fix.height_agl_m)
+        cov = cov * self.residual_scale(float(getattr(sol, "rms_px", math.nan)), c)
+        return VisionFix(fix.t_s, fix.north_m, fix.east_m, cov, fix.yaw_rad,
+                         replace(fix.quality, residual_correlation=c), fix.height_agl_m)
 
 
 def inflation(alpha: float, fraction: float) -> float:
@@ -299,44 +391,59 @@ def fit_model(samples: Sequence[FitSample],
 
 
 RESIDUAL_EXPONENT_GRID = tuple(float(p) for p in np.round(np.arange(0.05, 2.5001, 0.01), 2))
+CORRELATION_GAIN_GRID = tuple(float(g) for g in np.round(np.arange(0.0, 4.0001, 0.05), 2))
 
 
 def fit_residual_scale(nees: ArrayLike, rms_px: ArrayLike, coverage: float = 0.95,
-                       exponent_grid: Sequence[float] = RESIDUAL_EXPONENT_GRID
-                       ) -> tuple[float, float]:
-    """``(rms_reference_px, rms_exponent)`` that put ``coverage`` of the fixes inside their
-    ``coverage`` ellipse *whatever their RMS*: a linear quantile regression of ``log NEES`` on
-    ``log rms`` (fit on tuning seeds only).
+                       exponent_grid: Sequence[float] = RESIDUAL_EXPONENT_GRID,
+                       correlation: ArrayLike | None = None,
+                       gain_grid: Sequence[float] = CORRELATION_GAIN_GRID
+                       ) -> tuple[float, float, float]:
+    """``(rms_reference_px, rms_exponent, correlation_gain)`` that put ``coverage`` of the fixes
+    inside their ``coverage`` ellipse *whatever their RMS and residual correlation*: a linear
+    quantile regression of ``log NEES`` on ``log rms`` and the clipped correlation ``c``
+    (:func:`clipped_correlation`; fit on tuning seeds only).
 
     ``nees`` are the fixes' 2-D north/east NEES under the covariance *without* the residual
-    scale, ``rms_px`` their reprojection RMS. The scale ``f = (rms / r) ** p`` makes
-    ``NEES / f`` have its ``coverage`` quantile at the 2-DoF chi-square quantile. For each ``p``
-    the intercept is that quantile of ``log NEES - p log rms`` (exact for a fixed slope); ``p``
-    minimises the pinball loss. Why a quantile and not maximum likelihood: the errors are
-    heavy-tailed (a few false registrations), and the Gaussian likelihood chases them; the
-    filter needs the ellipses' coverage right.
+    scale, ``rms_px`` their reprojection RMS, ``correlation`` their residual correlations
+    (None: the one-variable law, gain 0). The scale ``f = (rms / r) ** p * exp(g c)`` makes
+    ``NEES / f`` have its ``coverage`` quantile at the 2-DoF chi-square quantile. For each
+    ``(p, g)`` the intercept is that quantile of ``log NEES - p log rms - g c`` (exact for fixed
+    slopes); ``(p, g)`` minimises the pinball loss. Why a quantile and not maximum likelihood:
+    the errors are heavy-tailed (a few false registrations), and the Gaussian likelihood chases
+    them; the filter needs the ellipses' coverage right.
     """
     n = np.asarray(nees, dtype=float).ravel()
     r = np.asarray(rms_px, dtype=float).ravel()
     if n.shape != r.shape:
         raise InputError(f"residual fit: {n.size} NEES values for {r.size} RMS values")
+    if correlation is None:
+        c_all, gains = np.zeros_like(r), (0.0,)
+    else:
+        c_raw = np.asarray(correlation, dtype=float).ravel()
+        if c_raw.shape != r.shape:
+            raise InputError(f"residual fit: {c_raw.size} correlations for {r.size} RMS values")
+        c_all, gains = np.array([clipped_correlation(float(v)) for v in c_raw]), tuple(gain_grid)
     if not 0.5 <= coverage < 1.0:
         raise InputError(f"residual fit: coverage {coverage} must be in [0.5, 1)")
     ok = np.isfinite(n) & (n > 0.0) & np.isfinite(r) & (r > 0.0)
     if int(ok.sum()) < 30:
         raise InputError(f"residual fit: {int(ok.sum())} usable fixes is too few (need >= 30)")
-    y, x = np.log(n[ok]), np.log(r[ok])
+    if any(g < 0.0 for g in gains) or not gains:
+        raise InputError(f"residual fit: correlation gains {gains} must be >= 0")
+    y, x, c_ok = np.log(n[ok]), np.log(r[ok]), c_all[ok]
     target = math.log(-2.0 * math.log(1.0 - coverage))  # 2-DoF chi-square quantile
-    best: tuple[float, float, float] | None = None
+    best: tuple[float, float, float, float] | None = None
     for p in exponent_grid:
         if p <= 0.0:
             raise InputError(f"residual fit: exponent grid value {p} must be > 0")
-        z = y - p * x
-        c = float(np.quantile(z, coverage))
-        res = z - c
-        loss = float(np.sum(np.maximum(coverage * res, (coverage - 1.0) * res)))
-        if best is None or loss < best[0]:
-            best = (loss, float(p), c)
+        for g in gains:
+            z = y - p * x - g * c_ok
+            q = float(np.quantile(z, coverage))
+            res = z - q
+            loss = float(np.sum(np.maximum(coverage * res, (coverage - 1.0) * res)))
+            if best is None or loss < best[0]:
+                best = (loss, float(p), float(g), q)
     assert best is not None
-    _, p, c = best
-    return float(math.exp((target - c) / p)), p
+    _, p, g, q = best
+    return float(math.exp((target - q) / p)), p, g

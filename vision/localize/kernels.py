@@ -417,3 +417,32 @@ def gaussian_pair_sum(north_sorted, east, correlation_m, cutoff_m):
             if d2 <= c2:
                 total += np.exp(k * d2)
     return total
+
+
+@njit(cache=True, nogil=True)
+def residual_pair_sums(north_sorted, east, res_u, res_v, used, correlation_m, cutoff_m):
+    """``(sum rho_ij, sum rho_ij (r_i . r_j), sum rho_ij^2 [both used])`` over pairs ``i < j``
+    within ``cutoff_m``, ``rho_ij = exp(-d_ij^2 / (2 L^2))`` of their ground distance (m), ``r``
+    the 2-D residuals ``(res_u, res_v)`` (zero where not ``used``); points sorted by north. One
+    sweep gives the consistency correction's pair sum (:func:`gaussian_pair_sum`'s value) and
+    the residual correlation's sums (:func:`vision.localize.consistency.pair_statistics`)."""
+    n = north_sorted.shape[0]
+    c2 = cutoff_m * cutoff_m
+    k = -0.5 / (correlation_m * correlation_m)
+    s_rho = 0.0
+    s_rr = 0.0
+    s_rho2 = 0.0
+    for i in range(n):
+        for j in range(i + 1, n):
+            dn = north_sorted[j] - north_sorted[i]
+            if dn > cutoff_m:
+                break
+            de = east[j] - east[i]
+            d2 = dn * dn + de * de
+            if d2 <= c2:
+                rho = np.exp(k * d2)
+                s_rho += rho
+                if used[i] and used[j]:
+                    s_rr += rho * (res_u[i] * res_u[j] + res_v[i] * res_v[j])
+                    s_rho2 += rho * rho
+    return s_rho, s_rr, s_rho2

@@ -72,6 +72,8 @@ def result_as_dict(result: VisionFix | NoFix, geo_map: GeoMap) -> dict[str, Any]
         "reprojection_rms_px": None if math.isnan(q.reprojection_rms_px) else q.reprojection_rms_px,
         "valid_overlap": q.valid_overlap, "time_ms": q.time_ms, "matcher": q.matcher,
         "attempt": q.attempt, "t_s": result.t_s,
+        "residual_correlation": None if math.isnan(q.residual_correlation)
+        else q.residual_correlation,
     }
     if isinstance(result, VisionFix):
         lat, lon = (float(v) for v in geo_map.latlon_from_ne(np.array([result.north_m,
