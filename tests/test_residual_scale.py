@@ -12,7 +12,14 @@ import pytest
 from fusion.errors import InputError
 from fusion.localizer import LocalizerPrior
 from fusion.types import CameraFrame, VisionFix
-from logs.experiments.residual_scale import RunFixes, coverage, records, refit_on_tuning
+from logs.experiments.residual_scale import (
+    LAWS,
+    RunFixes,
+    compare_laws,
+    coverage,
+    records,
+    refit_on_tuning,
+)
 from vision.localize.consistency import (
     DEFAULT_MODEL,
     RESIDUAL_SCALE_LIMITS,
@@ -52,8 +59,8 @@ def test_residual_scale_is_a_clipped_power_law_and_off_at_zero_reference() -> No
 
 def test_fit_recovers_the_power_law_of_synthetic_fixes() -> None:
     nees, rms, _ = _power_law_fixes(3, 1500, 3.0, 1.2)
-    ref, p, g = fit_residual_scale(nees, rms)
-    assert g == 0.0  # no correlations given: the one-variable law
+    ref, p, g, q = fit_residual_scale(nees, rms)
+    assert g == 0.0 and q == 0.0  # no correlations or inlier counts given: the one-variable law
     # 1500 fixes: over 40 seeds the fit's spread was 0.062 in p and 0.093 px in r (4 sigma here)
     assert p == pytest.approx(1.2, abs=0.25)
     assert ref == pytest.approx(3.0, abs=0.37)
@@ -85,7 +92,7 @@ def test_fit_refuses_too_few_or_mismatched_fixes() -> None:
 
 def test_fit_recovers_the_correlation_gain_of_synthetic_fixes() -> None:
     nees, rms, c = _power_law_fixes(6, 3000, 3.0, 1.0, gain=1.5)
-    ref, p, g = fit_residual_scale(nees, rms, correlation=c)
+    ref, p, g, _ = fit_residual_scale(nees, rms, correlation=c)
     # 3000 fixes: over 20 seeds the fit's spread was 0.043 in p, 0.091 in g, 0.13 px in r (5 sigma)
     assert p == pytest.approx(1.0, abs=0.22)
     assert g == pytest.approx(1.5, abs=0.46)
@@ -97,12 +104,35 @@ def test_fit_recovers_the_correlation_gain_of_synthetic_fixes() -> None:
         inside = float(np.mean(nees[sel] / f[sel] <= chi2))
         assert inside == pytest.approx(0.95, abs=4.0 * math.sqrt(0.95 * 0.05 / sel.sum()))
     # the one-variable law cannot: its correlated fixes fall outside more often
-    r1, p1, _ = fit_residual_scale(nees, rms)
+    r1, p1, _, _ = fit_residual_scale(nees, rms)
     m1 = ConsistencyModel(rms_reference_px=r1, rms_exponent=p1)
     f1 = np.array([m1.residual_scale(float(r)) for r in rms])
     hi = c >= 0.6
     assert float(np.mean(nees[hi] / f1[hi] <= chi2)) < 0.95 - 4.0 * math.sqrt(
         0.95 * 0.05 / hi.sum())
+
+
+def test_fit_recovers_the_inlier_exponent_of_synthetic_fixes() -> None:
+    """Fixes conservative in proportion to their inlier count: true covariance ``(rms / 3) *
+    (100 / n) ** 0.5`` times the claimed one, n log-uniform over 15-600."""
+    rng = np.random.default_rng(1008)  # not the fixes' seed: counts independent of the RMS
+    nees, rms, _ = _power_law_fixes(8, 3000, 3.0, 1.0)
+    n_in = np.exp(rng.uniform(math.log(15.0), math.log(600.0), nees.size)).round()
+    nees = nees * (100.0 / n_in) ** 0.5
+    ref, p, g, q = fit_residual_scale(nees, rms, inliers=n_in)
+    assert g == 0.0
+    # 3000 fixes: over 20 seeds the fit's spread was 0.055 in p and 0.032 in q (5 sigma)
+    assert p == pytest.approx(1.0, abs=0.28)
+    assert q == pytest.approx(0.5, abs=0.16)
+    m = ConsistencyModel(rms_reference_px=ref, rms_exponent=p, inlier_exponent=q)
+    f = np.array([m.residual_scale(float(r), inliers=int(k)) for r, k in zip(rms, n_in,
+                                                                             strict=True)])
+    chi2 = -2.0 * math.log(0.05)
+    for sel in (n_in < 60, n_in >= 200):  # few inliers and many alike
+        inside = float(np.mean(nees[sel] / f[sel] <= chi2))
+        assert inside == pytest.approx(0.95, abs=4.0 * math.sqrt(0.95 * 0.05 / sel.sum()))
+    with pytest.raises(InputError, match="inlier counts"):
+        fit_residual_scale(nees, rms, inliers=n_in[:-1])
 
 
 def test_residual_scale_uses_the_clipped_correlation_and_assumes_correlated_when_unmeasured(
@@ -115,6 +145,12 @@ def test_residual_scale_uses_the_clipped_correlation_and_assumes_correlated_when
     assert m.residual_scale(3.0, math.nan) == pytest.approx(math.e)  # not measured: correlated
     with pytest.raises(InputError, match="correlation_gain"):
         ConsistencyModel(1.5, 0.8, correlation_gain=-1.0)
+    mi = ConsistencyModel(1.5, 0.8, rms_reference_px=3.0, rms_exponent=1.0, inlier_exponent=0.5)
+    assert mi.residual_scale(3.0, inliers=400) == pytest.approx(0.5)
+    assert mi.residual_scale(3.0, inliers=25) == pytest.approx(2.0)
+    assert mi.residual_scale(3.0, inliers=0) == pytest.approx(1.0)  # count unknown: no term
+    with pytest.raises(InputError, match="inlier_exponent"):
+        ConsistencyModel(1.5, 0.8, inlier_exponent=-0.1)
 
 
 def _correlated_residuals(rng: np.random.Generator, n: int, share: float, length_m: float
@@ -181,8 +217,12 @@ def test_consistent_localizer_multiplies_the_fix_covariance_by_the_residual_scal
 def test_experiment_scores_raw_committed_and_refitted_coverage() -> None:
     nees, rms, c = _power_law_fixes(5, 1200, DEFAULT_MODEL.rms_reference_px,
                                     DEFAULT_MODEL.rms_exponent, DEFAULT_MODEL.correlation_gain)
-    runs = [RunFixes("alfa_turku_hard", 101, "alfa_turku", nees[:600], rms[:600], c[:600]),
-            RunFixes("alfa_turku_hard", 303, "alfa_turku", nees[600:], rms[600:], c[600:])]
+    n_in = np.exp(np.random.default_rng(6).uniform(math.log(15.0), math.log(600.0), 1200)).round()
+    nees = nees * (100.0 / n_in) ** DEFAULT_MODEL.inlier_exponent  # the committed law's fixes
+    runs = [RunFixes("alfa_turku_hard", 101, "alfa_turku", nees[:600], rms[:600], c[:600],
+                     n_in[:600]),
+            RunFixes("alfa_turku_hard", 303, "alfa_turku", nees[600:], rms[600:], c[600:],
+                     n_in[600:])]
     refit = refit_on_tuning(runs)
     assert refit is not None
     recs = records(runs, refit)
@@ -193,5 +233,8 @@ def test_experiment_scores_raw_committed_and_refitted_coverage() -> None:
         assert r.coverage_committed == pytest.approx(0.95, abs=tol)
         assert r.coverage_refit == pytest.approx(0.95, abs=tol)
         assert r.coverage_raw is not None and r.coverage_raw < r.coverage_committed
-    assert coverage(np.zeros(0), np.zeros(0), np.zeros(0), None) is None
+    assert coverage(np.zeros(0), np.zeros(0), np.zeros(0), np.zeros(0), None) is None
     assert refit_on_tuning(runs[1:]) is None  # no tuning seed: nothing is refitted
+    laws = compare_laws(runs).splitlines()
+    assert len(laws) == 2 + len(LAWS) and all(f"| {name} |" in "\n".join(laws) for name in LAWS)
+    assert compare_laws(runs[1:]) == ""

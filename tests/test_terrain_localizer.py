@@ -137,7 +137,9 @@ def test_terrain_fixes_get_the_correlated_feature_correction(world) -> None:
         grew += int(np.trace(got.covariance[:2, :2]) > 1.01 * np.trace(raw.covariance[:2, :2]))
         scaled = full.locate(CameraFrame(0.0, s.slope_image), prior)
         assert isinstance(scaled, VisionFix)
-        factor = DEFAULT_MODEL.residual_scale(float(tl.last.solution.rms_px))
+        factor = DEFAULT_MODEL.residual_scale(float(tl.last.solution.rms_px),
+                                              scaled.quality.residual_correlation,
+                                              int(np.count_nonzero(tl.last.inliers)))
         assert scaled.covariance == pytest.approx(factor * got.covariance, rel=1e-9)
     assert grew >= 1
 

@@ -251,7 +251,7 @@ def corrected_covs(records: Sequence[CovRecord], model: ConsistencyModel) -> lis
             s = r.fit_sample()
             out.append(model.covariance(s.covariance_full, s.ground_ne_m, s.attitude_sigmas,
                                         s.pixel_covariance, s.fix_covariance)
-                       * model.residual_scale(r.rms_px, r.residual_correlation))
+                       * model.residual_scale(r.rms_px, r.residual_correlation, r.inliers))
     return out
 
 

@@ -50,7 +50,12 @@ from logs.experiments.closed_loop import (
     config_from_args,
     write_json,
 )
-from vision.localize.consistency import DEFAULT_MODEL, ConsistencyModel, fit_residual_scale
+from vision.localize.consistency import (
+    DEFAULT_MODEL,
+    INLIER_REFERENCE,
+    ConsistencyModel,
+    fit_residual_scale,
+)
 
 FloatArray = NDArray[np.float64]
 CHI2_95_2DOF = -2.0 * math.log(0.05)
@@ -58,8 +63,8 @@ CHI2_95_2DOF = -2.0 * math.log(0.05)
 
 @dataclass(frozen=True, slots=True)
 class RunFixes:
-    """One run's fixes: 2-D NEES without the residual scale, their reprojection RMS (px) and
-    residual correlation (NaN where not measured or not recorded)."""
+    """One run's fixes: 2-D NEES without the residual scale, their reprojection RMS (px),
+    residual correlation (NaN where not measured or not recorded) and inlier count."""
 
     scenario: str
     seed: int
@@ -67,6 +72,7 @@ class RunFixes:
     nees_raw: FloatArray
     rms_px: FloatArray
     correlation: FloatArray
+    inliers: FloatArray
 
     @property
     def tuning(self) -> bool:
@@ -93,21 +99,22 @@ class ResidualRecord:
 
 
 def fixes_of_run(mcap_path: Path, truth_csv: Path, applied: ConsistencyModel | None
-                 ) -> tuple[FloatArray, FloatArray, FloatArray]:
-    """NEES (without the residual scale ``applied`` by the run, if any), RMS and residual
-    correlation of every fix."""
+                 ) -> tuple[FloatArray, FloatArray, FloatArray, FloatArray]:
+    """NEES (without the residual scale ``applied`` by the run, if any), RMS, residual
+    correlation and inlier count of every fix."""
     truth = load_truth_csv(truth_csv)
     ltp = run_frame(mcap_path)
     rows = [m.decode() for m in ch.read_messages(mcap_path, [ch.VISION_FIX_INFO],
                                                  allow_truncated=True)]
     rows = [r for r in rows if r.get("reprojection_rms_px") is not None]
     if not rows:
-        return np.zeros(0), np.zeros(0), np.zeros(0)
+        return np.zeros(0), np.zeros(0), np.zeros(0), np.zeros(0)
     t = np.array([r["t_s"] for r in rows], dtype=float)
     ne = np.array([[r["north_m"], r["east_m"]] for r in rows], dtype=float)
     rms = np.array([r["reprojection_rms_px"] for r in rows], dtype=float)
     corr = np.array([math.nan if r.get("residual_correlation") is None
                      else r["residual_correlation"] for r in rows], dtype=float)
+    inl = np.array([r.get("inliers") or 0 for r in rows], dtype=float)
     true_ne, ok = truth_at(truth, ltp, t)
     nees = np.full(len(rows), np.nan)
     for i, r in enumerate(rows):
@@ -117,20 +124,26 @@ def fixes_of_run(mcap_path: Path, truth_csv: Path, applied: ConsistencyModel | N
         d = int(round(math.sqrt(c.size)))
         P = c.reshape(d, d)[:2, :2]
         if applied is not None:
-            P = P / applied.residual_scale(float(rms[i]), float(corr[i]))
+            P = P / applied.residual_scale(float(rms[i]), float(corr[i]), int(inl[i]))
         e = ne[i] - true_ne[i]
         nees[i] = float(e @ np.linalg.solve(P, e))
     keep = np.isfinite(nees)
-    return nees[keep], rms[keep], corr[keep]
+    return nees[keep], rms[keep], corr[keep], inl[keep]
 
 
-def coverage(nees: FloatArray, rms: FloatArray, correlation: FloatArray,
+def scales(model: ConsistencyModel, rms: FloatArray, correlation: FloatArray,
+           inliers: FloatArray) -> FloatArray:
+    """``model``'s residual scale of each fix."""
+    return np.array([model.residual_scale(float(r), float(c), int(k))
+                     for r, c, k in zip(rms, correlation, inliers, strict=True)])
+
+
+def coverage(nees: FloatArray, rms: FloatArray, correlation: FloatArray, inliers: FloatArray,
              model: ConsistencyModel | None) -> float | None:
     """Fraction of fixes inside their 95 % ellipse under ``model``'s residual scale (None: raw)."""
     if nees.size == 0:
         return None
-    f = np.ones_like(nees) if model is None else np.array(
-        [model.residual_scale(float(r), float(c)) for r, c in zip(rms, correlation, strict=True)])
+    f = np.ones_like(nees) if model is None else scales(model, rms, correlation, inliers)
     return float(np.mean(nees / f <= CHI2_95_2DOF))
 
 
@@ -148,37 +161,58 @@ def collect(families: list[str], levels: list[str], seeds: list[int] | None, wor
                 folder = simulated_folder(work, name, seed)
                 mcap = run_path(work, folder, config)
                 replay_and_evaluate(folder, config, mcap, fresh=fresh)
-                nees, rms, corr = fixes_of_run(mcap, folder / "truth.csv", applied)
-                out.append(RunFixes(name, seed, family, nees, rms, corr))
+                nees, rms, corr, inl = fixes_of_run(mcap, folder / "truth.csv", applied)
+                out.append(RunFixes(name, seed, family, nees, rms, corr, inl))
     return out
 
 
 def records(runs: list[RunFixes], refit: ConsistencyModel | None) -> list[ResidualRecord]:
     out = []
     for r in runs:
-        scale = [DEFAULT_MODEL.residual_scale(float(x), float(c))
-                 for x, c in zip(r.rms_px, r.correlation, strict=True)]
-        args = (r.nees_raw, r.rms_px, r.correlation)
+        scale = scales(DEFAULT_MODEL, r.rms_px, r.correlation, r.inliers)
+        args = (r.nees_raw, r.rms_px, r.correlation, r.inliers)
         out.append(ResidualRecord(
             r.scenario, r.seed, "tuning" if r.tuning else "unseen", int(r.nees_raw.size),
             float(np.median(r.rms_px)) if r.rms_px.size else None,
             coverage(*args, None), coverage(*args, DEFAULT_MODEL),
             coverage(*args, refit) if refit is not None else None,
-            float(np.median(scale)) if scale else None,
+            float(np.median(scale)) if scale.size else None,
             float(np.nanmedian(r.correlation)) if np.isfinite(r.correlation).any() else None))
     return out
 
 
-def refit_on_tuning(runs: list[RunFixes]) -> ConsistencyModel | None:
-    """The residual scale refitted on the tuning seeds' fixes (None when there are none)."""
+LAWS = {"rms": (False, False), "rms + inliers": (False, True), "rms + correlation": (True, False),
+        "rms + correlation + inliers": (True, True)}
+"""The residual scale's laws compared (which of the correlation and inlier terms they have); the
+last is the committed law's form."""
+
+
+def refit_on_tuning(runs: list[RunFixes], correlation: bool = True, inliers: bool = True
+                    ) -> ConsistencyModel | None:
+    """The residual scale (with the terms asked for) refitted on the tuning seeds' fixes (None
+    when there are none)."""
     tune = [r for r in runs if r.tuning]
     if not tune:
         return None
-    ref, p, g = fit_residual_scale(np.concatenate([r.nees_raw for r in tune]),
-                                   np.concatenate([r.rms_px for r in tune]),
-                                   correlation=np.concatenate([r.correlation for r in tune]))
-    return dataclasses.replace(DEFAULT_MODEL, rms_reference_px=ref, rms_exponent=p,
-                               correlation_gain=g)
+    fit = fit_residual_scale(
+        np.concatenate([r.nees_raw for r in tune]), np.concatenate([r.rms_px for r in tune]),
+        correlation=np.concatenate([r.correlation for r in tune]) if correlation else None,
+        inliers=np.concatenate([r.inliers for r in tune]) if inliers else None)
+    return dataclasses.replace(DEFAULT_MODEL, **fit._asdict())
+
+
+def compare_laws(runs: list[RunFixes]) -> str:
+    """Markdown: each law of :data:`LAWS` refitted on the tuning seeds, and every run's fixes' own
+    95 % coverage under it (empty when no tuning seed is among ``runs``)."""
+    rows = []
+    for name, (corr, inl) in LAWS.items():
+        m = refit_on_tuning(runs, corr, inl)
+        if m is None:
+            return ""
+        rows.append([name, f"`{law(m)}`"] + [
+            fmt(coverage(r.nees_raw, r.rms_px, r.correlation, r.inliers, m)) for r in runs])
+    return markdown_table(["law (refitted on the tuning seeds)", "constants"]
+                          + [f"`{r.scenario}` {r.seed}" for r in runs], rows)
 
 
 HEADER = ["scenario", "seed", "fixes", "median RMS (px)", "fixes' own 95 % coverage: no scale",
@@ -191,6 +225,13 @@ def table(recs: list[ResidualRecord]) -> str:
              fmt(r.coverage_raw), fmt(r.coverage_committed), fmt(r.coverage_refit),
              fmt(r.median_scale_committed), fmt(r.median_correlation)] for r in recs]
     return markdown_table(HEADER, rows)
+
+
+def law(m: ConsistencyModel) -> str:
+    """The residual scale's law of ``m``, as printed."""
+    return (f"(rms / {m.rms_reference_px:.3g} px) ** {m.rms_exponent:.3g} * "
+            f"exp({m.correlation_gain:.3g} c) * ({INLIER_REFERENCE} / inliers) ** "
+            f"{m.inlier_exponent:.3g}")
 
 
 def add_parser(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
@@ -206,11 +247,14 @@ def run(args: argparse.Namespace) -> int:
     refit = refit_on_tuning(runs)
     recs = records(runs, refit)
     m = DEFAULT_MODEL
-    print(f"\nSimulated (closed-loop fbnav replay). Committed residual scale: (rms / "
-          f"{m.rms_reference_px:g} px) ** {m.rms_exponent:g} * exp({m.correlation_gain:g} c)" + (
-              f"; refitted on the tuning seeds: (rms / {refit.rms_reference_px:.2f} px) ** "
-              f"{refit.rms_exponent:.2f} * exp({refit.correlation_gain:.2f} c)"
-              if refit is not None else "; no tuning seed given") + "\n")
+    print(f"\nSimulated (closed-loop fbnav replay). Committed residual scale: {law(m)}" + (
+        f"; refitted on the tuning seeds: {law(refit)}" if refit is not None
+        else "; no tuning seed given") + "\n")
     print(table(recs))
+    laws = compare_laws(runs)
+    if laws:
+        print("\nThe laws compared: fixes' own 95 % coverage per run under each law refitted on "
+              "the tuning seeds only\n")
+        print(laws)
     write_json(args.json, recs)
     return 0

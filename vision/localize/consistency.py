@@ -41,15 +41,17 @@ covariance is multiplied by ``(rms / rms_reference_px) ** rms_exponent`` (clippe
 on those tuning runs' fixes only; ``fbnav experiment residual-scale`` re-scores it on any runs
 and refits it on the tuning seeds as a check (docs/results.md).
 
-Residual correlation (session 8, a diagnostic). The correlated-feature correction assumes the
-errors of nearby inliers are correlated on every frame; on unchanged imagery they are not, and
-there the fixes are 3-5 times conservative. :func:`pair_statistics` measures, in the same sweep
-over close pairs as ``N_eff``, the share ``c`` of the residual variance that inliers within ``L``
-share; each corrected fix carries it (``FixQuality.residual_correlation``, recorded in
-``/vision/fix_info``). The model can scale by ``exp(correlation_gain * c)`` too, fitted with the
-RMS law by :func:`fit_residual_scale`; the gain is 0 (off) in :data:`DEFAULT_MODEL` because on
-the closed-loop tuning runs the joint refit made ``hard`` more overconfident without bringing
-``same`` into the band (docs/results.md, *Residual correlation*).
+Residual correlation and inlier count (session 8). The correlated-feature correction assumes
+the errors of nearby inliers are correlated on every frame; on unchanged imagery they are not,
+and there the fixes were 3-5 times conservative (``same``: many inliers, independent errors) while
+at ``hard`` (few inliers, correlated errors) they stayed overconfident. Two observables tell the
+regimes apart: the inlier count and :func:`pair_statistics`' residual correlation ``c`` (the share
+of the residual variance that inliers within ``L`` share, measured in the same sweep over close
+pairs as ``N_eff``; each corrected fix carries it as ``FixQuality.residual_correlation``, recorded
+in ``/vision/fix_info``). The residual scale is therefore the three-term law
+``(rms / r) ** p * exp(g c) * (100 / inliers) ** q``, all four constants fitted together by
+:func:`fit_residual_scale` on the tuning runs (:data:`DEFAULT_MODEL`; docs/results.md, *The
+fixes' residual scale*).
 
 Use: :class:`ConsistentLocalizer` wraps a :class:`~vision.localize.robust.RobustLocalizer` (it
 reads the registration the localiser keeps in ``last``); :meth:`ConsistencyModel.correct` does
@@ -61,7 +63,7 @@ from __future__ import annotations
 import math
 from collections.abc import Sequence
 from dataclasses import dataclass, replace
-from typing import Any
+from typing import Any, NamedTuple
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
@@ -155,6 +157,11 @@ def residual_correlation(ground_ne_m: ArrayLike, residuals_px: ArrayLike,
     return pair_statistics(ground_ne_m, residuals_px, None, correlation_m)[1]
 
 
+INLIER_REFERENCE = 100
+"""The inlier count at which the residual scale's inlier term is 1 (a fixed reference, so that
+``rms_reference_px`` carries the law's intercept)."""
+
+
 def clipped_correlation(correlation: float) -> float:
     """The residual correlation the scale uses: clipped to [0, 1]; NaN (not measured) -> 1."""
     return 1.0 if not math.isfinite(correlation) else min(max(float(correlation), 0.0), 1.0)
@@ -168,9 +175,10 @@ the fitted data's RMS range an extrapolated power law is not evidence."""
 @dataclass(frozen=True, slots=True)
 class ConsistencyModel:
     """Correlated-feature-error correction (module docstring): ``correlation_m`` = L (m),
-    ``alpha`` the residual global variance factor (>= 1 means inflate); ``rms_reference_px`` and
-    ``rms_exponent`` the residual scale ``(rms / rms_reference_px) ** rms_exponent`` applied to
-    the corrected covariance (module docstring, *Residual scale*; ``rms_reference_px`` = 0: off).
+    ``alpha`` the residual global variance factor (>= 1 means inflate); ``rms_reference_px``,
+    ``rms_exponent``, ``correlation_gain`` and ``inlier_exponent`` the residual scale applied to
+    the corrected covariance (:meth:`residual_scale`; module docstring, *Residual scale*;
+    ``rms_reference_px`` = 0: off).
     """
 
     correlation_m: float = 0.0
@@ -178,6 +186,7 @@ class ConsistencyModel:
     rms_reference_px: float = 0.0
     rms_exponent: float = 1.0
     correlation_gain: float = 0.0
+    inlier_exponent: float = 0.0
 
     def __post_init__(self) -> None:
         if not (math.isfinite(self.correlation_m) and self.correlation_m >= 0.0):
@@ -193,20 +202,27 @@ class ConsistencyModel:
         if not (math.isfinite(self.correlation_gain) and 0.0 <= self.correlation_gain <= 10.0):
             raise InputError(f"consistency model: correlation_gain {self.correlation_gain} must "
                              "be in [0, 10]")
+        if not (math.isfinite(self.inlier_exponent) and 0.0 <= self.inlier_exponent <= 4.0):
+            raise InputError(f"consistency model: inlier_exponent {self.inlier_exponent} must "
+                             "be in [0, 4]")
 
-    def residual_scale(self, rms_px: float, correlation: float = math.nan) -> float:
-        """The covariance factor for a fix whose inliers' reprojection RMS is ``rms_px`` (px) and
-        residual correlation ``correlation`` (:func:`residual_correlation`):
-        ``(rms / rms_reference_px) ** rms_exponent * exp(correlation_gain * c)``, ``c`` the
-        correlation clipped to [0, 1] (NaN, not measured: 1, the correlated case), the product
-        clipped to :data:`RESIDUAL_SCALE_LIMITS`; 1 when the scale is off or the RMS is not a
-        positive finite number."""
+    def residual_scale(self, rms_px: float, correlation: float = math.nan,
+                       inliers: int = 0) -> float:
+        """The covariance factor for a fix whose inliers' reprojection RMS is ``rms_px`` (px),
+        residual correlation ``correlation`` (:func:`pair_statistics`) and inlier count
+        ``inliers``: ``(rms / rms_reference_px) ** rms_exponent * exp(correlation_gain * c) *
+        (INLIER_REFERENCE / inliers) ** inlier_exponent``, ``c`` the correlation clipped to
+        [0, 1] (NaN, not measured: 1, the correlated case), the inlier term 1 when ``inliers``
+        is not positive; the product clipped to :data:`RESIDUAL_SCALE_LIMITS`; 1 when the scale
+        is off or the RMS is not a positive finite number."""
         if self.rms_reference_px == 0.0 or not (math.isfinite(rms_px) and rms_px > 0.0):
             return 1.0
         lo, hi = RESIDUAL_SCALE_LIMITS
         f = (rms_px / self.rms_reference_px) ** self.rms_exponent
         if self.correlation_gain > 0.0:
             f *= math.exp(self.correlation_gain * clipped_correlation(correlation))
+        if self.inlier_exponent > 0.0 and inliers > 0:
+            f *= (INLIER_REFERENCE / inliers) ** self.inlier_exponent
         return float(min(max(f, lo), hi))
 
     def covariance(self, covariance_full: ArrayLike, ground_ne_m: ArrayLike,
@@ -249,7 +265,8 @@ class ConsistencyModel:
             cov = self._covariance(fraction, sol.covariance_full, None, sol.covariance,
                                    fix.covariance / getattr(registration, "covariance_scale", 1.0))
         cov = cov * getattr(registration, "covariance_scale", 1.0)  # a retry's (robust.py)
-        cov = cov * self.residual_scale(float(getattr(sol, "rms_px", math.nan)), c)
+        cov = cov * self.residual_scale(float(getattr(sol, "rms_px", math.nan)), c,
+                                        int(np.count_nonzero(registration.inliers)))
         return VisionFix(fix.t_s, fix.north_m, fix.east_m, cov, fix.yaw_rad,
                          replace(fix.quality, residual_correlation=c), fix.height_agl_m)
 
@@ -283,8 +300,8 @@ def scaled_covariance(k: float, covariance_full: ArrayLike,
     return out
 
 
-DEFAULT_MODEL = ConsistencyModel(correlation_m=1.5, alpha=0.7937, rms_reference_px=2.74,
-                                 rms_exponent=1.02)
+DEFAULT_MODEL = ConsistencyModel(correlation_m=1.5, alpha=0.7937, rms_reference_px=4.65,
+                                 rms_exponent=0.82, correlation_gain=0.75, inlier_exponent=0.50)
 """Maximum likelihood on the tuning seeds 1 and 2 of ``alfa_turku_perturbed`` at simulator noise
 1.0 (every 10th frame: 123 fixes), grid :data:`CORRELATION_GRID_M` x :data:`ALPHA_GRID`::
 
@@ -295,11 +312,13 @@ Checked (never fitted) on seeds 3, 4, 5 and at 0x / 1.5x noise: ``docs/experimen
 fitted at one appearance level (``perturbed``) and 40 m AGL; at ``same`` it is conservative (no
 scene change there), at ``hard`` measure before trusting it.
 
-The residual scale ``(rms / 2.74 px) ** 1.02`` (module docstring) was fitted by
-:func:`fit_residual_scale` on the 7 299 fixes of the closed-loop tuning runs at commit ``08840a3``
-(``fbnav experiment closed-loop --scenario alfa_turku --seeds 101 --levels same mild perturbed
-hard`` and ``--scenario lawnmower_turku --seeds 202 --levels perturbed hard``, the residual scale
-off); ``fbnav experiment residual-scale`` refits it on the tuning seeds as a check."""
+The residual scale ``(rms / 4.65 px) ** 0.82 * exp(0.75 c) * (100 / inliers) ** 0.50`` (module
+docstring; session 8) was fitted by :func:`fit_residual_scale` on the 7 297 fixes of the
+closed-loop tuning runs at commit ``e7b1065`` (``fbnav experiment closed-loop --scenario
+alfa_turku --seeds 101 --levels same mild perturbed hard`` and ``--scenario lawnmower_turku
+--seeds 202 --levels perturbed hard``; the committed scale then, ``(rms / 2.74 px) ** 1.02``
+fitted the same way at ``08840a3`` in session 7, divided out); ``fbnav experiment
+residual-scale`` refits it on the tuning seeds as a check."""
 
 
 class ConsistentLocalizer:
@@ -391,27 +410,40 @@ def fit_model(samples: Sequence[FitSample],
 
 
 RESIDUAL_EXPONENT_GRID = tuple(float(p) for p in np.round(np.arange(0.05, 2.5001, 0.01), 2))
-CORRELATION_GAIN_GRID = tuple(float(g) for g in np.round(np.arange(0.0, 4.0001, 0.05), 2))
+CORRELATION_GAIN_GRID = tuple(float(g) for g in np.round(np.arange(0.0, 4.0001, 0.25), 2))
+INLIER_EXPONENT_GRID = tuple(float(q) for q in np.round(np.arange(0.0, 1.5001, 0.05), 2))
+
+
+class ResidualFit(NamedTuple):
+    """:func:`fit_residual_scale`'s law (the :class:`ConsistencyModel` fields of that name)."""
+
+    rms_reference_px: float
+    rms_exponent: float
+    correlation_gain: float
+    inlier_exponent: float
 
 
 def fit_residual_scale(nees: ArrayLike, rms_px: ArrayLike, coverage: float = 0.95,
                        exponent_grid: Sequence[float] = RESIDUAL_EXPONENT_GRID,
                        correlation: ArrayLike | None = None,
-                       gain_grid: Sequence[float] = CORRELATION_GAIN_GRID
-                       ) -> tuple[float, float, float]:
-    """``(rms_reference_px, rms_exponent, correlation_gain)`` that put ``coverage`` of the fixes
-    inside their ``coverage`` ellipse *whatever their RMS and residual correlation*: a linear
-    quantile regression of ``log NEES`` on ``log rms`` and the clipped correlation ``c``
-    (:func:`clipped_correlation`; fit on tuning seeds only).
+                       gain_grid: Sequence[float] = CORRELATION_GAIN_GRID,
+                       inliers: ArrayLike | None = None,
+                       inlier_grid: Sequence[float] = INLIER_EXPONENT_GRID) -> ResidualFit:
+    """The residual scale's law that puts ``coverage`` of the fixes inside their ``coverage``
+    ellipse *whatever their RMS, residual correlation and inlier count*: a linear quantile
+    regression of ``log NEES`` on ``log rms``, the clipped correlation ``c``
+    (:func:`clipped_correlation`) and ``log(inliers / INLIER_REFERENCE)`` (fit on tuning seeds
+    only).
 
     ``nees`` are the fixes' 2-D north/east NEES under the covariance *without* the residual
-    scale, ``rms_px`` their reprojection RMS, ``correlation`` their residual correlations
-    (None: the one-variable law, gain 0). The scale ``f = (rms / r) ** p * exp(g c)`` makes
-    ``NEES / f`` have its ``coverage`` quantile at the 2-DoF chi-square quantile. For each
-    ``(p, g)`` the intercept is that quantile of ``log NEES - p log rms - g c`` (exact for fixed
-    slopes); ``(p, g)`` minimises the pinball loss. Why a quantile and not maximum likelihood:
-    the errors are heavy-tailed (a few false registrations), and the Gaussian likelihood chases
-    them; the filter needs the ellipses' coverage right.
+    scale, ``rms_px`` their reprojection RMS, ``correlation`` their residual correlations and
+    ``inliers`` their inlier counts (None: that term is left out, its coefficient 0). The scale
+    ``f = (rms / r) ** p * exp(g c) * (INLIER_REFERENCE / n) ** q`` makes ``NEES / f`` have its
+    ``coverage`` quantile at the 2-DoF chi-square quantile. For each ``(p, g, q)`` on the grids
+    the intercept is that quantile of ``log NEES - log f`` without ``r`` (exact for fixed slopes);
+    the slopes minimise the pinball loss. Why a quantile and not maximum likelihood: the errors
+    are heavy-tailed (a few false registrations), and the Gaussian likelihood chases them; the
+    filter needs the ellipses' coverage right.
     """
     n = np.asarray(nees, dtype=float).ravel()
     r = np.asarray(rms_px, dtype=float).ravel()
@@ -424,26 +456,37 @@ def fit_residual_scale(nees: ArrayLike, rms_px: ArrayLike, coverage: float = 0.9
         if c_raw.shape != r.shape:
             raise InputError(f"residual fit: {c_raw.size} correlations for {r.size} RMS values")
         c_all, gains = np.array([clipped_correlation(float(v)) for v in c_raw]), tuple(gain_grid)
+    if inliers is None:
+        k_all, qs = np.full_like(r, float(INLIER_REFERENCE)), (0.0,)
+    else:
+        k_all = np.asarray(inliers, dtype=float).ravel()
+        if k_all.shape != r.shape:
+            raise InputError(f"residual fit: {k_all.size} inlier counts for {r.size} RMS values")
+        qs = tuple(inlier_grid)
     if not 0.5 <= coverage < 1.0:
         raise InputError(f"residual fit: coverage {coverage} must be in [0.5, 1)")
-    ok = np.isfinite(n) & (n > 0.0) & np.isfinite(r) & (r > 0.0)
+    ok = np.isfinite(n) & (n > 0.0) & np.isfinite(r) & (r > 0.0) & np.isfinite(k_all) \
+        & (k_all > 0.0)
     if int(ok.sum()) < 30:
         raise InputError(f"residual fit: {int(ok.sum())} usable fixes is too few (need >= 30)")
-    if any(g < 0.0 for g in gains) or not gains:
-        raise InputError(f"residual fit: correlation gains {gains} must be >= 0")
+    if not gains or any(g < 0.0 for g in gains) or not qs or any(q < 0.0 for q in qs):
+        raise InputError(f"residual fit: correlation gains {gains} and inlier exponents {qs} "
+                         "must be >= 0")
     y, x, c_ok = np.log(n[ok]), np.log(r[ok]), c_all[ok]
+    k_ok = np.log(k_all[ok] / INLIER_REFERENCE)
     target = math.log(-2.0 * math.log(1.0 - coverage))  # 2-DoF chi-square quantile
-    best: tuple[float, float, float, float] | None = None
+    best: tuple[float, float, float, float, float] | None = None
     for p in exponent_grid:
         if p <= 0.0:
             raise InputError(f"residual fit: exponent grid value {p} must be > 0")
         for g in gains:
-            z = y - p * x - g * c_ok
-            q = float(np.quantile(z, coverage))
-            res = z - q
-            loss = float(np.sum(np.maximum(coverage * res, (coverage - 1.0) * res)))
-            if best is None or loss < best[0]:
-                best = (loss, float(p), float(g), q)
+            for q_in in qs:
+                z = y - p * x - g * c_ok + q_in * k_ok
+                icpt = float(np.quantile(z, coverage))
+                res = z - icpt
+                loss = float(np.sum(np.maximum(coverage * res, (coverage - 1.0) * res)))
+                if best is None or loss < best[0]:
+                    best = (loss, float(p), float(g), float(q_in), icpt)
     assert best is not None
-    _, p, g, q = best
-    return float(math.exp((target - q) / p)), p, g
+    _, p, g, q_in, icpt = best
+    return ResidualFit(float(math.exp((target - icpt) / p)), p, g, q_in)
