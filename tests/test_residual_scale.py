@@ -113,22 +113,22 @@ def test_fit_recovers_the_correlation_gain_of_synthetic_fixes() -> None:
 
 
 def test_fit_recovers_the_inlier_exponent_of_synthetic_fixes() -> None:
-    """Fixes conservative in proportion to their inlier count: true covariance ``(rms / 3) *
-    (100 / n) ** 0.5`` times the claimed one, n log-uniform over 15-600."""
+    """Fixes overconfident with few inliers: true covariance ``(rms / 3) * (100 / min(n, 100)) **
+    0.5`` times the claimed one, n log-uniform over 15-600."""
     rng = np.random.default_rng(1008)  # not the fixes' seed: counts independent of the RMS
     nees, rms, _ = _power_law_fixes(8, 3000, 3.0, 1.0)
     n_in = np.exp(rng.uniform(math.log(15.0), math.log(600.0), nees.size)).round()
-    nees = nees * (100.0 / n_in) ** 0.5
+    nees = nees * (100.0 / np.minimum(n_in, 100.0)) ** 0.5
     ref, p, g, q = fit_residual_scale(nees, rms, inliers=n_in)
     assert g == 0.0
-    # 3000 fixes: over 20 seeds the fit's spread was 0.055 in p and 0.032 in q (5 sigma)
+    # 3000 fixes: over 20 seeds the fit's spread was 0.054 in p and 0.052 in q (5 sigma)
     assert p == pytest.approx(1.0, abs=0.28)
-    assert q == pytest.approx(0.5, abs=0.16)
+    assert q == pytest.approx(0.5, abs=0.27)
     m = ConsistencyModel(rms_reference_px=ref, rms_exponent=p, inlier_exponent=q)
     f = np.array([m.residual_scale(float(r), inliers=int(k)) for r, k in zip(rms, n_in,
                                                                              strict=True)])
     chi2 = -2.0 * math.log(0.05)
-    for sel in (n_in < 60, n_in >= 200):  # few inliers and many alike
+    for sel in (n_in < 40, n_in >= 100):  # few inliers and many alike
         inside = float(np.mean(nees[sel] / f[sel] <= chi2))
         assert inside == pytest.approx(0.95, abs=4.0 * math.sqrt(0.95 * 0.05 / sel.sum()))
     with pytest.raises(InputError, match="inlier counts"):
@@ -146,7 +146,7 @@ def test_residual_scale_uses_the_clipped_correlation_and_assumes_correlated_when
     with pytest.raises(InputError, match="correlation_gain"):
         ConsistencyModel(1.5, 0.8, correlation_gain=-1.0)
     mi = ConsistencyModel(1.5, 0.8, rms_reference_px=3.0, rms_exponent=1.0, inlier_exponent=0.5)
-    assert mi.residual_scale(3.0, inliers=400) == pytest.approx(0.5)
+    assert mi.residual_scale(3.0, inliers=400) == pytest.approx(1.0)  # many: never shrunk
     assert mi.residual_scale(3.0, inliers=25) == pytest.approx(2.0)
     assert mi.residual_scale(3.0, inliers=0) == pytest.approx(1.0)  # count unknown: no term
     with pytest.raises(InputError, match="inlier_exponent"):
@@ -218,7 +218,7 @@ def test_experiment_scores_raw_committed_and_refitted_coverage() -> None:
     nees, rms, c = _power_law_fixes(5, 1200, DEFAULT_MODEL.rms_reference_px,
                                     DEFAULT_MODEL.rms_exponent, DEFAULT_MODEL.correlation_gain)
     n_in = np.exp(np.random.default_rng(6).uniform(math.log(15.0), math.log(600.0), 1200)).round()
-    nees = nees * (100.0 / n_in) ** DEFAULT_MODEL.inlier_exponent  # the committed law's fixes
+    nees = nees * (100.0 / np.minimum(n_in, 100.0)) ** DEFAULT_MODEL.inlier_exponent  # the law's
     runs = [RunFixes("alfa_turku_hard", 101, "alfa_turku", nees[:600], rms[:600], c[:600],
                      n_in[:600]),
             RunFixes("alfa_turku_hard", 303, "alfa_turku", nees[600:], rms[600:], c[600:],

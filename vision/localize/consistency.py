@@ -49,7 +49,8 @@ regimes apart: the inlier count and :func:`pair_statistics`' residual correlatio
 of the residual variance that inliers within ``L`` share, measured in the same sweep over close
 pairs as ``N_eff``; each corrected fix carries it as ``FixQuality.residual_correlation``, recorded
 in ``/vision/fix_info``). The residual scale is therefore the three-term law
-``(rms / r) ** p * exp(g c) * (100 / inliers) ** q``, all four constants fitted together by
+``(rms / r) ** p * exp(g c) * (100 / min(inliers, 100)) ** q``, all four constants fitted
+together by
 :func:`fit_residual_scale` on the tuning runs (:data:`DEFAULT_MODEL`; docs/results.md, *The
 fixes' residual scale*).
 
@@ -158,8 +159,12 @@ def residual_correlation(ground_ne_m: ArrayLike, residuals_px: ArrayLike,
 
 
 INLIER_REFERENCE = 100
-"""The inlier count at which the residual scale's inlier term is 1 (a fixed reference, so that
-``rms_reference_px`` carries the law's intercept)."""
+"""The residual scale's inlier term is ``(INLIER_REFERENCE / min(inliers, INLIER_REFERENCE)) **
+q``: it inflates fixes with fewer inliers and is 1 from this count up (a fixed reference, so that
+``rms_reference_px`` carries the law's intercept). It never shrinks a fix for having many
+inliers: across appearance levels many inliers go with small errors (unchanged imagery), but
+within a level they do not (at ``perturbed`` the fixes with the most inliers were the
+overconfident ones, session 8)."""
 
 
 def clipped_correlation(correlation: float) -> float:
@@ -211,7 +216,8 @@ class ConsistencyModel:
         """The covariance factor for a fix whose inliers' reprojection RMS is ``rms_px`` (px),
         residual correlation ``correlation`` (:func:`pair_statistics`) and inlier count
         ``inliers``: ``(rms / rms_reference_px) ** rms_exponent * exp(correlation_gain * c) *
-        (INLIER_REFERENCE / inliers) ** inlier_exponent``, ``c`` the correlation clipped to
+        (INLIER_REFERENCE / min(inliers, INLIER_REFERENCE)) ** inlier_exponent``, ``c`` the
+        correlation clipped to
         [0, 1] (NaN, not measured: 1, the correlated case), the inlier term 1 when ``inliers``
         is not positive; the product clipped to :data:`RESIDUAL_SCALE_LIMITS`; 1 when the scale
         is off or the RMS is not a positive finite number."""
@@ -222,7 +228,7 @@ class ConsistencyModel:
         if self.correlation_gain > 0.0:
             f *= math.exp(self.correlation_gain * clipped_correlation(correlation))
         if self.inlier_exponent > 0.0 and inliers > 0:
-            f *= (INLIER_REFERENCE / inliers) ** self.inlier_exponent
+            f *= (INLIER_REFERENCE / min(inliers, INLIER_REFERENCE)) ** self.inlier_exponent
         return float(min(max(f, lo), hi))
 
     def covariance(self, covariance_full: ArrayLike, ground_ne_m: ArrayLike,
@@ -300,8 +306,8 @@ def scaled_covariance(k: float, covariance_full: ArrayLike,
     return out
 
 
-DEFAULT_MODEL = ConsistencyModel(correlation_m=1.5, alpha=0.7937, rms_reference_px=4.65,
-                                 rms_exponent=0.82, correlation_gain=0.75, inlier_exponent=0.50)
+DEFAULT_MODEL = ConsistencyModel(correlation_m=1.5, alpha=0.7937, rms_reference_px=5.28,
+                                 rms_exponent=0.90, correlation_gain=0.75, inlier_exponent=0.60)
 """Maximum likelihood on the tuning seeds 1 and 2 of ``alfa_turku_perturbed`` at simulator noise
 1.0 (every 10th frame: 123 fixes), grid :data:`CORRELATION_GRID_M` x :data:`ALPHA_GRID`::
 
@@ -312,8 +318,8 @@ Checked (never fitted) on seeds 3, 4, 5 and at 0x / 1.5x noise: ``docs/experimen
 fitted at one appearance level (``perturbed``) and 40 m AGL; at ``same`` it is conservative (no
 scene change there), at ``hard`` measure before trusting it.
 
-The residual scale ``(rms / 4.65 px) ** 0.82 * exp(0.75 c) * (100 / inliers) ** 0.50`` (module
-docstring; session 8) was fitted by :func:`fit_residual_scale` on the 7 297 fixes of the
+The residual scale ``(rms / 5.28 px) ** 0.90 * exp(0.75 c) * (100 / min(inliers, 100)) ** 0.60``
+(module docstring; session 8) was fitted by :func:`fit_residual_scale` on the 7 297 fixes of the
 closed-loop tuning runs at commit ``e7b1065`` (``fbnav experiment closed-loop --scenario
 alfa_turku --seeds 101 --levels same mild perturbed hard`` and ``--scenario lawnmower_turku
 --seeds 202 --levels perturbed hard``; the committed scale then, ``(rms / 2.74 px) ** 1.02``
@@ -432,13 +438,15 @@ def fit_residual_scale(nees: ArrayLike, rms_px: ArrayLike, coverage: float = 0.9
     """The residual scale's law that puts ``coverage`` of the fixes inside their ``coverage``
     ellipse *whatever their RMS, residual correlation and inlier count*: a linear quantile
     regression of ``log NEES`` on ``log rms``, the clipped correlation ``c``
-    (:func:`clipped_correlation`) and ``log(inliers / INLIER_REFERENCE)`` (fit on tuning seeds
+    (:func:`clipped_correlation`) and ``log(min(inliers, INLIER_REFERENCE) / INLIER_REFERENCE)``
+    (fit on tuning seeds
     only).
 
     ``nees`` are the fixes' 2-D north/east NEES under the covariance *without* the residual
     scale, ``rms_px`` their reprojection RMS, ``correlation`` their residual correlations and
     ``inliers`` their inlier counts (None: that term is left out, its coefficient 0). The scale
-    ``f = (rms / r) ** p * exp(g c) * (INLIER_REFERENCE / n) ** q`` makes ``NEES / f`` have its
+    ``f = (rms / r) ** p * exp(g c) * (INLIER_REFERENCE / min(n, INLIER_REFERENCE)) ** q`` makes
+    ``NEES / f`` have its
     ``coverage`` quantile at the 2-DoF chi-square quantile. For each ``(p, g, q)`` on the grids
     the intercept is that quantile of ``log NEES - log f`` without ``r`` (exact for fixed slopes);
     the slopes minimise the pinball loss. Why a quantile and not maximum likelihood: the errors
@@ -473,7 +481,7 @@ def fit_residual_scale(nees: ArrayLike, rms_px: ArrayLike, coverage: float = 0.9
         raise InputError(f"residual fit: correlation gains {gains} and inlier exponents {qs} "
                          "must be >= 0")
     y, x, c_ok = np.log(n[ok]), np.log(r[ok]), c_all[ok]
-    k_ok = np.log(k_all[ok] / INLIER_REFERENCE)
+    k_ok = np.log(np.minimum(k_all[ok], INLIER_REFERENCE) / INLIER_REFERENCE)
     target = math.log(-2.0 * math.log(1.0 - coverage))  # 2-DoF chi-square quantile
     best: tuple[float, float, float, float, float] | None = None
     for p in exponent_grid:
