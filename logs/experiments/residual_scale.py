@@ -230,8 +230,8 @@ def table(recs: list[ResidualRecord]) -> str:
 def law(m: ConsistencyModel) -> str:
     """The residual scale's law of ``m``, as printed."""
     return (f"(rms / {m.rms_reference_px:.3g} px) ** {m.rms_exponent:.3g} * "
-            f"exp({m.correlation_gain:.3g} c) * ({INLIER_REFERENCE} / inliers) ** "
-            f"{m.inlier_exponent:.3g}")
+            f"exp({m.correlation_gain:.3g} c) * ({INLIER_REFERENCE} / min(inliers, "
+            f"{INLIER_REFERENCE})) ** {m.inlier_exponent:.3g}")
 
 
 def add_parser(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:

@@ -50,9 +50,8 @@ of the residual variance that inliers within ``L`` share, measured in the same s
 pairs as ``N_eff``; each corrected fix carries it as ``FixQuality.residual_correlation``, recorded
 in ``/vision/fix_info``). The residual scale is therefore the three-term law
 ``(rms / r) ** p * exp(g c) * (100 / min(inliers, 100)) ** q``, all four constants fitted
-together by
-:func:`fit_residual_scale` on the tuning runs (:data:`DEFAULT_MODEL`; docs/results.md, *The
-fixes' residual scale*).
+together by :func:`fit_residual_scale` on the tuning runs (:data:`DEFAULT_MODEL`;
+docs/results.md, *The fixes' residual scale*).
 
 Use: :class:`ConsistentLocalizer` wraps a :class:`~vision.localize.robust.RobustLocalizer` (it
 reads the registration the localiser keeps in ``last``); :meth:`ConsistencyModel.correct` does
@@ -217,10 +216,10 @@ class ConsistencyModel:
         residual correlation ``correlation`` (:func:`pair_statistics`) and inlier count
         ``inliers``: ``(rms / rms_reference_px) ** rms_exponent * exp(correlation_gain * c) *
         (INLIER_REFERENCE / min(inliers, INLIER_REFERENCE)) ** inlier_exponent``, ``c`` the
-        correlation clipped to
-        [0, 1] (NaN, not measured: 1, the correlated case), the inlier term 1 when ``inliers``
-        is not positive; the product clipped to :data:`RESIDUAL_SCALE_LIMITS`; 1 when the scale
-        is off or the RMS is not a positive finite number."""
+        correlation clipped to [0, 1] (NaN, not measured: 1, the correlated case), the inlier
+        term 1 when ``inliers`` is not positive; the product clipped to
+        :data:`RESIDUAL_SCALE_LIMITS`; 1 when the scale is off or the RMS is not a positive
+        finite number."""
         if self.rms_reference_px == 0.0 or not (math.isfinite(rms_px) and rms_px > 0.0):
             return 1.0
         lo, hi = RESIDUAL_SCALE_LIMITS
@@ -439,16 +438,15 @@ def fit_residual_scale(nees: ArrayLike, rms_px: ArrayLike, coverage: float = 0.9
     ellipse *whatever their RMS, residual correlation and inlier count*: a linear quantile
     regression of ``log NEES`` on ``log rms``, the clipped correlation ``c``
     (:func:`clipped_correlation`) and ``log(min(inliers, INLIER_REFERENCE) / INLIER_REFERENCE)``
-    (fit on tuning seeds
-    only).
+    (fit on tuning seeds only).
 
     ``nees`` are the fixes' 2-D north/east NEES under the covariance *without* the residual
     scale, ``rms_px`` their reprojection RMS, ``correlation`` their residual correlations and
     ``inliers`` their inlier counts (None: that term is left out, its coefficient 0). The scale
     ``f = (rms / r) ** p * exp(g c) * (INLIER_REFERENCE / min(n, INLIER_REFERENCE)) ** q`` makes
-    ``NEES / f`` have its
-    ``coverage`` quantile at the 2-DoF chi-square quantile. For each ``(p, g, q)`` on the grids
-    the intercept is that quantile of ``log NEES - log f`` without ``r`` (exact for fixed slopes);
+    ``NEES / f`` have its ``coverage`` quantile at the 2-DoF chi-square quantile. For each
+    ``(p, g, q)`` on the grids the intercept is that quantile of ``log NEES - log f`` without
+    ``r`` (exact for fixed slopes);
     the slopes minimise the pinball loss. Why a quantile and not maximum likelihood: the errors
     are heavy-tailed (a few false registrations), and the Gaussian likelihood chases them; the
     filter needs the ellipses' coverage right.
