@@ -112,7 +112,7 @@ class FilterConfig:
     lost_eph_m: float = _f(200.0, "mode LOST (and relocalisation) above this eph", "m", min=1.0, max=100000.0)
     dead_reckoning_after_s: float = _f(3.0, "mode DEAD_RECKONING when no fix was fused for this long", "s", min=0.1, max=600.0)
     input_correlation_s: float = _f(0.1, "correlation time of the airspeed and AHRS yaw input errors not in the heading-bias state (process noise 2 sigma^2 tau per second; 1 s before session 7; docs/fusion.md)", "s", min=0.01, max=60.0)
-    vision_fix_correlation_s: float = _f(0.4, "correlation time of vision fix errors (overlapping frames, shared attitude error): a fix dt after the previous one has its covariance scaled by coth(dt / 2 tau); 0: fixes independent (0 before session 7; docs/fusion.md)", "s", min=0.0, max=600.0)
+    vision_fix_correlation_s: float = _f(0.2, "correlation time of vision fix errors (overlapping frames, shared attitude error): a fix dt after the previous one has its covariance scaled by coth(dt / 2 tau); 0: fixes independent (0 before session 7, 0.4 s in session 7; the fixes' measured lag-1 autocorrelation gives 0.2 s; docs/fusion.md)", "s", min=0.0, max=600.0)
     adaptive_fix_noise: bool = _f(True, "scale each vision fix's covariance by the covariance-matching estimate from the last fused fixes' innovations against the fixes' own covariance (inflate only unless adaptive_fix_min_scale < 1; fusion/adaptive.py, docs/fusion.md)")
     adaptive_fix_window: int = _f(50, "fused vision fixes in the adaptive scale's window", "", min=2, max=100000)
     adaptive_fix_max_scale: float = _f(10.0, "largest adaptive scale of a vision fix's covariance", "", min=1.0, max=1000.0)
