@@ -455,15 +455,17 @@ def fit_residual_scale(nees: ArrayLike, rms_px: ArrayLike, coverage: float = 0.9
     r = np.asarray(rms_px, dtype=float).ravel()
     if n.shape != r.shape:
         raise InputError(f"residual fit: {n.size} NEES values for {r.size} RMS values")
+    gains: tuple[float, ...] = (0.0,)
+    qs: tuple[float, ...] = (0.0,)
     if correlation is None:
-        c_all, gains = np.zeros_like(r), (0.0,)
+        c_all = np.zeros_like(r)
     else:
         c_raw = np.asarray(correlation, dtype=float).ravel()
         if c_raw.shape != r.shape:
             raise InputError(f"residual fit: {c_raw.size} correlations for {r.size} RMS values")
         c_all, gains = np.array([clipped_correlation(float(v)) for v in c_raw]), tuple(gain_grid)
     if inliers is None:
-        k_all, qs = np.full_like(r, float(INLIER_REFERENCE)), (0.0,)
+        k_all = np.full_like(r, float(INLIER_REFERENCE))
     else:
         k_all = np.asarray(inliers, dtype=float).ravel()
         if k_all.shape != r.shape:
