@@ -238,3 +238,18 @@ def test_experiment_scores_raw_committed_and_refitted_coverage() -> None:
     laws = compare_laws(runs).splitlines()
     assert len(laws) == 2 + len(LAWS) and all(f"| {name} |" in "\n".join(laws) for name in LAWS)
     assert compare_laws(runs[1:]) == ""
+
+
+def test_pair_statistics_gives_n_eff_of_all_inliers_and_the_correlation_of_the_used_ones() -> None:
+    from vision.localize.consistency import effective_fraction, pair_statistics
+
+    rng = np.random.default_rng(21)
+    g, r = _correlated_residuals(rng, 300, 0.5, 1.5)
+    used = rng.uniform(size=300) > 0.2
+    r_bad = r.copy()
+    r_bad[~used] = 1e6  # an unused point's residual must not count
+    fraction, c = pair_statistics(g, r_bad, used, 1.5)
+    assert fraction == effective_fraction(g, 1.5)
+    assert c == residual_correlation(g[used], r[used], 1.5)
+    with pytest.raises(InputError, match="used flags"):
+        pair_statistics(g, r, used[:-1], 1.5)
