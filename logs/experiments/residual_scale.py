@@ -201,12 +201,13 @@ def refit_on_tuning(runs: list[RunFixes], correlation: bool = True, inliers: boo
     return dataclasses.replace(DEFAULT_MODEL, **fit._asdict())
 
 
-def compare_laws(runs: list[RunFixes]) -> str:
+def compare_laws(runs: list[RunFixes], refit: ConsistencyModel | None = None) -> str:
     """Markdown: each law of :data:`LAWS` refitted on the tuning seeds, and every run's fixes' own
-    95 % coverage under it (empty when no tuning seed is among ``runs``)."""
+    95 % coverage under it (empty when no tuning seed is among ``runs``). ``refit``: the last
+    (committed) law's refit when already computed (:func:`refit_on_tuning`'s default)."""
     rows = []
     for name, (corr, inl) in LAWS.items():
-        m = refit_on_tuning(runs, corr, inl)
+        m = refit if refit is not None and corr and inl else refit_on_tuning(runs, corr, inl)
         if m is None:
             return ""
         rows.append([name, f"`{law(m)}`"] + [
@@ -251,7 +252,7 @@ def run(args: argparse.Namespace) -> int:
         f"; refitted on the tuning seeds: {law(refit)}" if refit is not None
         else "; no tuning seed given") + "\n")
     print(table(recs))
-    laws = compare_laws(runs)
+    laws = compare_laws(runs, refit)
     if laws:
         print("\nThe laws compared: fixes' own 95 % coverage per run under each law refitted on "
               "the tuning seeds only\n")

@@ -71,7 +71,7 @@ from numpy.typing import ArrayLike, NDArray
 from fusion.errors import InputError
 from fusion.localizer import Localizer, LocalizerPrior
 from fusion.types import CameraFrame, NoFix, VisionFix
-from vision.localize.kernels import gaussian_pair_sum, residual_pair_sums
+from vision.localize.kernels import residual_pair_sums
 
 FloatArray = NDArray[np.float64]
 
@@ -83,9 +83,9 @@ def effective_fraction(ground_ne_m: ArrayLike, correlation_m: float) -> float:
     """``N_eff / N`` of points whose errors correlate as ``exp(-d^2 / (2 L^2))`` (1 when L = 0).
 
     ``ground_ne_m`` (N, 2) metres. ``N_eff = N^2 / sum_ij rho(d_ij)``; the result is in (0, 1].
-    Only pairs within ``CUTOFF_SIGMAS * L`` count (a compiled sweep along north,
-    :func:`vision.localize.kernels.gaussian_pair_sum`): the cost grows with the number of
-    close pairs, not with ``N^2``.
+    Only pairs within ``CUTOFF_SIGMAS * L`` count (the compiled sweep along north of
+    :func:`pair_statistics`, here without residuals): the cost grows with the number of close
+    pairs, not with ``N^2``.
     """
     g = np.asarray(ground_ne_m, dtype=float).reshape(-1, 2)
     if not (math.isfinite(correlation_m) and correlation_m >= 0.0):
@@ -95,11 +95,7 @@ def effective_fraction(ground_ne_m: ArrayLike, correlation_m: float) -> float:
         return 1.0
     if not np.all(np.isfinite(g)):
         raise InputError("consistency: ground points contain NaN or inf")
-    order = np.argsort(g[:, 0], kind="stable")
-    total = n + 2.0 * gaussian_pair_sum(np.ascontiguousarray(g[order, 0]),
-                                        np.ascontiguousarray(g[order, 1]), float(correlation_m),
-                                        CUTOFF_SIGMAS * float(correlation_m))
-    return float(min(1.0, n / total))
+    return pair_statistics(g, np.zeros_like(g), np.zeros(n, dtype=bool), correlation_m)[0]
 
 
 MIN_PAIR_WEIGHT = 1.0

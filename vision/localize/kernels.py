@@ -1,7 +1,7 @@
 """Compiled inner loops of the robust matcher (numba): gated Hamming nearest neighbours, the
 solve's projection with its Jacobian, the whole Levenberg-Marquardt pose solve (normal equations
 accumulated in one pass, a small Cholesky solve; :func:`lm_pose`), and the consistency
-correction's Gaussian pair sum.
+correction's Gaussian pair sums (:func:`residual_pair_sums`).
 
 Why the solve is compiled too: its numpy version was dominated by small-array overhead (~5
 evaluations per solve, ~1.7 solves a frame, each evaluation a dozen numpy calls on (N, 2, 6)
@@ -396,36 +396,13 @@ def lm_pose(B, intr, dist, has_dist, g, up, uv_obs, la, lb, lc, x, a0, prior_w2,
 
 
 @njit(cache=True, nogil=True)
-def gaussian_pair_sum(north_sorted, east, correlation_m, cutoff_m):
-    """``sum_{i<j, d_ij <= cutoff} exp(-d_ij^2 / (2 L^2))`` over points sorted by north (m).
-
-    ``north_sorted`` (N,) ascending and ``east`` (N,) in the same order; the sweep along north
-    stops a point's partners at ``cutoff_m`` (the consistency correction's pair sum,
-    :func:`vision.localize.consistency.effective_fraction`).
-    """
-    n = north_sorted.shape[0]
-    c2 = cutoff_m * cutoff_m
-    k = -0.5 / (correlation_m * correlation_m)
-    total = 0.0
-    for i in range(n):
-        for j in range(i + 1, n):
-            dn = north_sorted[j] - north_sorted[i]
-            if dn > cutoff_m:
-                break
-            de = east[j] - east[i]
-            d2 = dn * dn + de * de
-            if d2 <= c2:
-                total += np.exp(k * d2)
-    return total
-
-
-@njit(cache=True, nogil=True)
 def residual_pair_sums(north_sorted, east, res_u, res_v, used, correlation_m, cutoff_m):
     """``(sum rho_ij, sum rho_ij (r_i . r_j), sum rho_ij^2 [both used])`` over pairs ``i < j``
     within ``cutoff_m``, ``rho_ij = exp(-d_ij^2 / (2 L^2))`` of their ground distance (m), ``r``
     the 2-D residuals ``(res_u, res_v)`` (zero where not ``used``); points sorted by north. One
-    sweep gives the consistency correction's pair sum (:func:`gaussian_pair_sum`'s value) and
-    the residual correlation's sums (:func:`vision.localize.consistency.pair_statistics`)."""
+    sweep gives the consistency correction's Gaussian pair sum and
+    the residual correlation's sums (:func:`vision.localize.consistency.pair_statistics`;
+    :func:`~vision.localize.consistency.effective_fraction` uses only the first)."""
     n = north_sorted.shape[0]
     c2 = cutoff_m * cutoff_m
     k = -0.5 / (correlation_m * correlation_m)
